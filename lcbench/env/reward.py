@@ -1,0 +1,88 @@
+"""Every reward variant of the study, in one place, as data.
+
+The paper's reward per decision period is piecewise: a collision gives r_co; otherwise an
+illegal lane change gives r_ch1, an invalid one r_ch2, a legal one r_v + r_ch3, and normal
+driving r_v, with r_v = lambda * (v - v_ref). Variants change coefficients or add a chain
+collision term; the terms are returned separately so they can be logged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    r_co: float = -10.0
+    r_ch1: float = -5.0
+    r_ch2: float = -3.0
+    r_ch3: float = -1.0
+    lambda_v: float = 0.04
+    v_ref_mph: float = 25.0
+    r_chain: float = 0.0
+    penalize_illegal: bool = True
+    penalize_invalid: bool = True
+    charge_vetoed_requests: bool = False
+    """The original code charges r_ch3 also for a request the rule filter cancels."""
+
+
+REWARD_VARIANTS: dict[str, RewardParams] = {
+    "paper": RewardParams(),
+    "original_code": RewardParams(r_co=-20.0, charge_vetoed_requests=True),
+    "chain_collision": RewardParams(r_chain=-20.0),
+    "no_lane_change_cost": RewardParams(r_ch3=0.0),
+    "speed_only": RewardParams(r_ch3=0.0, penalize_illegal=False, penalize_invalid=False),
+    "heavy_collision": RewardParams(r_co=-50.0),
+}
+
+
+def reward_params(variant: str, overrides: dict | None = None) -> RewardParams:
+    """The named variant with any coefficient overridden; unknown names raise ValueError."""
+    if variant not in REWARD_VARIANTS:
+        raise ValueError(
+            f"reward: unknown variant {variant!r}; allowed: {', '.join(REWARD_VARIANTS)}"
+        )
+    overrides = dict(overrides or {})
+    known = {f.name for f in fields(RewardParams)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(
+            f"reward_overrides: unknown key {unknown[0]!r}; allowed: {', '.join(sorted(known))}"
+        )
+    return replace(REWARD_VARIANTS[variant], **overrides)
+
+
+@dataclass(frozen=True)
+class DecisionOutcome:
+    """What happened in one decision period, as far as the reward is concerned."""
+
+    speed_mph: float
+    collisions: int = 0
+    chain_collisions: int = 0
+    illegal: bool = False
+    invalid: bool = False
+    requested: bool = False
+    executed: bool = False
+    vetoed: bool = False
+
+
+def reward_terms(params: RewardParams, outcome: DecisionOutcome) -> dict[str, float]:
+    """The reward of one decision period, split into named terms that sum to it."""
+    terms = {"collision": 0.0, "illegal": 0.0, "invalid": 0.0, "lane_change": 0.0, "speed": 0.0}
+    if outcome.collisions > 0:
+        terms["collision"] = params.r_co
+    elif outcome.illegal and params.penalize_illegal:
+        terms["illegal"] = params.r_ch1
+    elif outcome.invalid and params.penalize_invalid:
+        terms["invalid"] = params.r_ch2
+    else:
+        terms["speed"] = params.lambda_v * (outcome.speed_mph - params.v_ref_mph)
+        charged = outcome.executed or (outcome.vetoed and params.charge_vetoed_requests)
+        if outcome.requested and not outcome.illegal and charged:
+            terms["lane_change"] = params.r_ch3
+    terms["chain"] = params.r_chain * outcome.chain_collisions
+    return terms
+
+
+def as_dict(params: RewardParams) -> dict:
+    return asdict(params)
