@@ -85,6 +85,10 @@ class TrafficCore(ABC):
     def leader(self, x: float, lane: int) -> tuple[float, float] | None:
         """Centre-to-centre distance and speed of the nearest traffic vehicle ahead of x in lane."""
 
+    def place(self, vehicles: list[tuple[float, int, float, float]]) -> None:
+        """Replace the traffic by vehicles given as (x, lane, speed, desired speed), for scenes."""
+        raise NotImplementedError
+
     def sync_render(self) -> None:
         """Bring `road.vehicles` up to date before highway-env draws it."""
         return None
@@ -149,6 +153,11 @@ class HighwayEnvTraffic(TrafficCore):
         )
         vehicle.timer = float(self.rng.uniform(0.0, IDMVehicle.LANE_CHANGE_DELAY))
         return vehicle
+
+    def place(self, vehicles: list[tuple[float, int, float, float]]) -> None:
+        self.road.vehicles = [self.ego] + [
+            self._make_vehicle(x, lane, speed, desired) for x, lane, speed, desired in vehicles
+        ]
 
     @property
     def traffic(self) -> list[Vehicle]:
