@@ -1,0 +1,284 @@
+"""The report stage: MLflow runs in, tables, figures and one HTML page out.
+
+Everything is read from MLflow (never from files other stages wrote), so the same call works
+against the project's SQLite store or a shared tracking server. Missing data is written as
+missing: a method or reward variant without FINISHED runs is a "no runs" row, not a guess.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import pandas as pd
+from mlflow.tracking import MlflowClient
+
+from lcbench.report import figures, lap
+from lcbench.report.data import REPO_ROOT, RunData, load_runs
+from lcbench.report.html import Section, render_page
+from lcbench.report.tables import (
+    ABLATION_METRICS,
+    METHODS,
+    METRICS,
+    REWARDS,
+    BootstrapConfig,
+    Comparison,
+    ablation_display,
+    ablation_table,
+    compare_rule_dqn,
+    paper_display,
+    paper_table,
+    per_run_stats,
+    to_latex,
+    to_markdown,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class GifConfig:
+    enabled: bool = True
+    seconds: float = 30.0
+    method: str = "rule_dqn"
+    seed: int = 12345
+    max_width: int = 720
+
+
+@dataclass
+class ReportConfig:
+    """What to read and where to write; `pipelines/report.py` fills it from conf/report.yaml."""
+
+    tracking_uri: str | None = None
+    out_dir: str = str(REPO_ROOT / "reports")
+    mlflow_experiments: list[str] | None = None
+    paper_experiment: str = "paper_table"
+    paper_reward: str = "paper"
+    ablation_experiment: str = "reward_ablation"
+    ablation_methods: list[str] = field(default_factory=lambda: ["dqn", "rule_dqn"])
+    rewards: list[str] = field(default_factory=lambda: list(REWARDS))
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    train_episodes_in_figure: int = 10
+    bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
+    gif: GifConfig = field(default_factory=GifConfig)
+    log_to_mlflow: bool = True
+    report_mlflow_experiment: str = "lcbench"
+    progress: bool = True
+
+
+@dataclass
+class ReportResult:
+    out_dir: Path
+    files: dict[str, Path]
+    paper: pd.DataFrame
+    ablation: pd.DataFrame
+    comparison: Comparison
+    gif_note: str
+    report_run_id: str | None
+    data: RunData
+
+
+FILES = {
+    "paper_md": "paper_table.md",
+    "paper_csv": "paper_table.csv",
+    "paper_tex": "paper_table.tex",
+    "paper_seeds_csv": "paper_table_per_seed.csv",
+    "ablation_md": "ablation_table.md",
+    "ablation_csv": "ablation_table.csv",
+    "lane_changes_png": "figures/lane_changes_train_test.png",
+    "training_png": "figures/training_curves.png",
+    "ablation_png": "figures/reward_ablation.png",
+    "gif": "figures/test_lap.gif",
+    "html": "index.html",
+}
+
+
+def _stats(data: RunData, **select) -> pd.DataFrame:
+    return per_run_stats(data, data.select("test", **select))
+
+
+def _paper_markdown(cfg: ReportConfig, table, comparison, stats) -> str:
+    header, rows = paper_display(table)
+    pct = f"{cfg.bootstrap.confidence:.0%}"
+    lines = [
+        "# Paper table: test metrics per method",
+        "",
+        f"Source: FINISHED test runs tagged `lcbench.experiment={cfg.paper_experiment}`, "
+        f"`lcbench.reward={cfg.paper_reward}`. Each cell: mean over seeds [{pct} percentile "
+        f"bootstrap interval over seeds, {cfg.bootstrap.n_resamples} resamples]. "
+        "Per seed: average speed and lane changes are means over its test episodes, safety rate "
+        "is the share of test episodes without a collision, collisions per 100 km are its test "
+        "collisions over its test distance. 'Paper' columns: PAPER.md's table (one seed).",
+        "",
+        to_markdown(header, rows),
+        comparison.line,
+        "",
+    ]
+    if stats.empty:
+        lines.append("No FINISHED test runs found for this experiment; nothing is estimated.")
+    return "\n".join(lines) + "\n"
+
+
+def _ablation_markdown(cfg: ReportConfig, table) -> str:
+    header, rows = ablation_display(table)
+    pct = f"{cfg.bootstrap.confidence:.0%}"
+    any_rows = bool((table["n_seeds"].fillna(0) > 0).any()) if len(table) else False
+    lines = [
+        "# Reward ablation: every reward variant with the rule filter on and off",
+        "",
+        f"Source: FINISHED test runs tagged `lcbench.experiment={cfg.ablation_experiment}`, "
+        f"methods {', '.join(cfg.ablation_methods)}. Each cell: mean over seeds [{pct} bootstrap "
+        "interval over seeds]; chain collisions are traffic collisions set off behind the ego "
+        "after its lane change, per test episode.",
+        "",
+        to_markdown(header, rows),
+    ]
+    if not any_rows:
+        lines.append(f"No FINISHED `{cfg.ablation_experiment}` test runs in MLflow yet: "
+                     "every row is 'no runs'.")
+    return "\n".join(lines) + "\n"
+
+
+def _gif(cfg: ReportConfig, data: RunData, path: Path) -> tuple[Path | None, str]:
+    """Render the test-lap clip; returns (path or None, a sentence for the page)."""
+    if not cfg.gif.enabled:
+        return None, "Test-lap clip disabled in the report config (gif.enabled=false)."
+    try:
+        clip = lap.render_clip(cfg, data, path)
+    except ImportError as exc:  # the environment package may not be importable yet
+        return None, f"No test-lap clip: the environment could not be imported ({exc})."
+    except Exception as exc:
+        log.warning("test-lap clip failed:\n%s", traceback.format_exc())
+        return None, f"No test-lap clip: rendering failed ({type(exc).__name__}: {exc})."
+    return clip.path, clip.description
+
+
+def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_note) -> str:
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    n_train = int((data.runs["stage"] == "train").sum()) if len(data.runs) else 0
+    n_test = int((data.runs["stage"] == "test").sum()) if len(data.runs) else 0
+    meta = [
+        f"Generated {now} from MLflow at {data.tracking_uri} "
+        f"({n_train} training and {n_test} test runs FINISHED).",
+        "Every number below is read back from MLflow; nothing is typed in except the paper's "
+        "values, which are marked as such.",
+    ]
+    pct = f"{cfg.bootstrap.confidence:.0%}"
+    sections = []
+    s = Section("Paper table")
+    s.text(
+        f"Test metrics per method, experiment '{cfg.paper_experiment}', reward "
+        f"'{cfg.paper_reward}'. Cell: mean over seeds [{pct} bootstrap interval over seeds]. "
+        "Shaded columns: the paper's values (one seed, Udacity simulator)."
+    )
+    header, rows = paper_display(paper_tbl)
+    s.table(header, rows, paper_cols={i for i, h in enumerate(header) if h == "Paper"})
+    s.text(comparison.line, "verdict")
+    for note in data.notes:
+        s.text(note, "note")
+    sections.append(s)
+    s = Section("Frequency of lane changes")
+    s.text("Lane changes per episode in the first training episodes and in the test episodes, "
+           "as in the report's figure (the report: training mean 64.1, test about 10).")
+    s.image(files["lane_changes_png"], "Lane changes per episode, training vs test")
+    sections.append(s)
+    s = Section("Training curves")
+    s.image(files["training_png"], "Lane changes, speed, collisions and return per episode")
+    sections.append(s)
+    s = Section("Reward ablation")
+    header, rows = ablation_display(ablation_tbl)
+    s.text(f"Experiment '{cfg.ablation_experiment}': every reward variant with the rule filter "
+           f"on and off. Cell: mean over seeds [{pct} bootstrap interval].")
+    s.table(header, rows)
+    if not (ablation_tbl["n_seeds"].fillna(0) > 0).any():
+        s.text(f"No FINISHED '{cfg.ablation_experiment}' test runs in MLflow yet.", "warn")
+    s.image(files["ablation_png"], "Reward ablation, filter on vs off")
+    sections.append(s)
+    s = Section("A test lap")
+    cls = "warn" if "FALLBACK" in gif_note or gif_path is None else "note"
+    s.text(gif_note, cls)
+    if gif_path is not None:
+        s.image(gif_path, "Test lap rendered by highway-env (ego in green)")
+    sections.append(s)
+    s = Section("Files")
+    s.text("Also written next to this page and logged to the MLflow report run: "
+           + ", ".join(FILES[k] for k in FILES if k != "html") + ".")
+    sections.append(s)
+    return render_page("lcbench: lane-change DQN with rule-based constraints", meta, sections)
+
+
+def _log_report_run(cfg: ReportConfig, uri: str, out_dir: Path, files: dict[str, Path]) -> str:
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(cfg.report_mlflow_experiment)
+    exp_id = exp.experiment_id if exp else client.create_experiment(cfg.report_mlflow_experiment)
+    tags = {"lcbench.stage": "report", "lcbench.experiment": cfg.paper_experiment,
+            "lcbench.ablation_experiment": cfg.ablation_experiment}
+    run = client.create_run(exp_id, tags=tags, run_name=f"report-{cfg.paper_experiment}")
+    rid = run.info.run_id
+    try:
+        flat = {k: str(v)[:500] for k, v in asdict(cfg).items() if k not in ("bootstrap", "gif")}
+        flat.update({f"bootstrap.{k}": str(v) for k, v in asdict(cfg.bootstrap).items()})
+        for k, v in flat.items():
+            client.log_param(rid, k, v)
+        for path in files.values():
+            if path is not None and Path(path).exists():
+                rel = Path(path).relative_to(out_dir).parent
+                client.log_artifact(rid, str(path), None if str(rel) == "." else str(rel))
+        client.set_terminated(rid, "FINISHED")
+    except BaseException:
+        client.set_terminated(rid, "FAILED")
+        raise
+    return rid
+
+
+def build_report(cfg: ReportConfig) -> ReportResult:
+    """Read MLflow, write every report file under cfg.out_dir, log them to a report run."""
+    out = Path(cfg.out_dir)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    files = {k: out / v for k, v in FILES.items()}
+    data = load_runs(cfg.tracking_uri, mlflow_experiments=cfg.mlflow_experiments,
+                     progress=cfg.progress)
+    boot = cfg.bootstrap
+
+    pstats = _stats(data, experiment=cfg.paper_experiment, reward=cfg.paper_reward)
+    ptable = paper_table(pstats, boot, methods=cfg.methods)
+    comparison = compare_rule_dqn(pstats, boot)
+    files["paper_md"].write_text(_paper_markdown(cfg, ptable, comparison, pstats))
+    ptable.to_csv(files["paper_csv"], index=False)
+    pstats.sort_values(["method", "seed"]).to_csv(files["paper_seeds_csv"], index=False)
+    header, rows = paper_display(ptable)
+    files["paper_tex"].write_text(to_latex(
+        header, rows,
+        caption=f"Test metrics per method: mean over seeds [{boot.confidence:.0%} bootstrap "
+                "interval]; Paper = the report's values. " + comparison.line,
+        label="tab:paper"))
+
+    astats = _stats(data, experiment=cfg.ablation_experiment, method=cfg.ablation_methods)
+    atable = ablation_table(astats, boot, rewards=cfg.rewards)
+    files["ablation_md"].write_text(_ablation_markdown(cfg, atable))
+    atable.to_csv(files["ablation_csv"], index=False)
+
+    figures.lane_changes_train_test(
+        data, files["lane_changes_png"], experiment=cfg.paper_experiment,
+        reward=cfg.paper_reward, n_train=cfg.train_episodes_in_figure, methods=cfg.methods)
+    figures.training_curves(data, files["training_png"], experiment=cfg.paper_experiment,
+                            reward=cfg.paper_reward, methods=cfg.methods)
+    figures.reward_ablation(atable, files["ablation_png"], ABLATION_METRICS,
+                            rewards=cfg.rewards, confidence=boot.confidence)
+
+    if files["gif"].exists():
+        files["gif"].unlink()
+    gif_path, gif_note = _gif(cfg, data, files["gif"])
+    if gif_path is None:
+        files["gif"] = None
+    files["html"].write_text(
+        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note))
+    rid = _log_report_run(cfg, data.tracking_uri, out, files) if cfg.log_to_mlflow else None
+    log.info("report written to %s%s", out, f" and logged to run {rid}" if rid else "")
+    return ReportResult(out, files, ptable, atable, comparison, gif_note, rid, data)
+
+
+__all__ = ["ReportConfig", "GifConfig", "ReportResult", "build_report", "METRICS"]

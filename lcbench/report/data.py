@@ -1,0 +1,215 @@
+"""Read lcbench runs back from MLflow into two tidy tables.
+
+The report talks to MLflow only through `MlflowClient`, so the same code reads a local SQLite
+store or a remote tracking server. Only FINISHED runs count: a RUNNING or FAILED run is a sweep
+still in progress or a crash, and its partial numbers must not enter the table.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+from mlflow.entities import ViewType
+from mlflow.tracking import MlflowClient
+from tqdm.auto import tqdm
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+TAG = {
+    "method": "lcbench.method",
+    "reward": "lcbench.reward",
+    "rules": "lcbench.rules",
+    "seed": "lcbench.seed",
+    "stage": "lcbench.stage",
+    "experiment": "lcbench.experiment",
+    "train_run_id": "lcbench.train_run_id",
+    "env": "lcbench.env",
+    "config_hash": "lcbench.config_hash",
+}
+
+# Per-episode metric names (without the "train/" or "test/" prefix) the report reads.
+EPISODE_METRICS = {
+    "train": (
+        "avg_speed_mph",
+        "lane_changes",
+        "collisions",
+        "return",
+        "epsilon",
+        "rule_vetoes",
+        "decisions",
+        "chain_collisions",
+        "distance_m",
+    ),
+    "test": (
+        "avg_speed_mph",
+        "lane_changes",
+        "collisions",
+        "chain_collisions",
+        "distance_m",
+        "return",
+    ),
+}
+SUMMARY_METRICS = ("test/safety_rate", "test/mean_avg_speed_mph", "test/mean_lane_changes")
+
+# Columns that identify one logical run; a repeated one (same tags) keeps only the newest.
+RUN_KEY = ("experiment", "method", "reward", "rules", "seed", "stage")
+
+
+def resolve_tracking_uri(uri: str | None = None) -> str:
+    """An explicit URI, else MLFLOW_TRACKING_URI, else the project's SQLite store (DESIGN.md)."""
+    if uri:
+        return str(uri)
+    env = os.environ.get("MLFLOW_TRACKING_URI")
+    if env:
+        return env
+    return f"sqlite:///{REPO_ROOT / 'mlflow.db'}"
+
+
+@dataclass
+class RunData:
+    """What the report knows: one row per run, and one row per (run, episode)."""
+
+    runs: pd.DataFrame
+    episodes: pd.DataFrame
+    tracking_uri: str
+    notes: list[str] = field(default_factory=list)
+
+    def select(self, stage: str, **tags) -> pd.DataFrame:
+        """Runs of a stage whose tags equal the given values (None means any)."""
+        df = self.runs[self.runs["stage"] == stage]
+        for key, value in tags.items():
+            if value is None:
+                continue
+            if isinstance(value, (list, tuple, set)):
+                df = df[df[key].isin(list(value))]
+            else:
+                df = df[df[key] == value]
+        return df
+
+    def episodes_of(self, run_ids) -> pd.DataFrame:
+        return self.episodes[self.episodes["run_id"].isin(list(run_ids))]
+
+
+def _search_all(client: MlflowClient, experiment_ids: list[str], filter_string: str) -> list:
+    runs, token = [], None
+    while True:
+        page = client.search_runs(
+            experiment_ids,
+            filter_string=filter_string,
+            run_view_type=ViewType.ACTIVE_ONLY,
+            max_results=1000,
+            page_token=token,
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def _experiment_ids(client: MlflowClient, names: list[str] | None) -> list[str]:
+    exps, token = [], None
+    while True:
+        page = client.search_experiments(view_type=ViewType.ACTIVE_ONLY, page_token=token)
+        exps.extend(page)
+        token = page.token
+        if not token:
+            break
+    if names:
+        exps = [e for e in exps if e.name in set(names)]
+    return [e.experiment_id for e in exps]
+
+
+def _seed(value: str | None) -> int | None:
+    try:
+        return int(value) if value is not None else None
+    except ValueError:
+        return None
+
+
+def _history(client: MlflowClient, run_id: str, stage: str) -> pd.DataFrame:
+    """Per-episode metrics of one run, wide; a step logged twice keeps its latest value."""
+    frames = []
+    for name in EPISODE_METRICS.get(stage, ()):
+        hist = client.get_metric_history(run_id, f"{stage}/{name}")
+        if not hist:
+            continue
+        df = pd.DataFrame(
+            {
+                "step": [m.step for m in hist],
+                "ts": [m.timestamp for m in hist],
+                "value": [m.value for m in hist],
+            }
+        )
+        df = df.sort_values(["step", "ts"]).drop_duplicates("step", keep="last")
+        frames.append(df.set_index("step")["value"].rename(name))
+    if not frames:
+        return pd.DataFrame()
+    wide = pd.concat(frames, axis=1).sort_index()
+    wide.index.name = "step"
+    wide = wide.reset_index()
+    wide.insert(0, "run_id", run_id)
+    return wide
+
+
+def load_runs(
+    tracking_uri: str | None = None,
+    *,
+    mlflow_experiments: list[str] | None = None,
+    stages: tuple[str, ...] = ("train", "test"),
+    progress: bool = True,
+) -> RunData:
+    """Every FINISHED lcbench run of the given stages, with its per-episode history."""
+    uri = resolve_tracking_uri(tracking_uri)
+    client = MlflowClient(tracking_uri=uri)
+    notes: list[str] = []
+    exp_ids = _experiment_ids(client, mlflow_experiments)
+    rows = []
+    if exp_ids:
+        for stage in stages:
+            flt = f"tags.`{TAG['stage']}` = '{stage}' and attributes.status = 'FINISHED'"
+            for run in _search_all(client, exp_ids, flt):
+                tags = run.data.tags
+                row = {
+                    "run_id": run.info.run_id,
+                    "experiment_id": run.info.experiment_id,
+                    "start_time": run.info.start_time,
+                    "run_name": run.info.run_name,
+                }
+                for col, tag in TAG.items():
+                    row[col] = tags.get(tag)
+                row["seed"] = _seed(row["seed"])
+                row["experiment"] = row["experiment"] or "adhoc"
+                for key in SUMMARY_METRICS:
+                    row[key] = run.data.metrics.get(key)
+                rows.append(row)
+    cols = ["run_id", "experiment_id", "start_time", "run_name", *TAG, *SUMMARY_METRICS]
+    runs = pd.DataFrame(rows, columns=cols)
+    if not runs.empty:
+        runs = runs.sort_values("start_time")
+        dup = runs.duplicated(list(RUN_KEY), keep="last")
+        if dup.any():
+            notes.append(
+                f"{int(dup.sum())} older duplicate run(s) with the same tags ignored "
+                "(the newest FINISHED run of each method/reward/rules/seed/stage is used)."
+            )
+            runs = runs[~dup]
+        runs = runs.reset_index(drop=True)
+    histories = []
+    it = runs.itertuples(index=False)
+    for run in tqdm(it, total=len(runs), desc="reading MLflow runs", disable=not progress):
+        hist = _history(client, run.run_id, run.stage)
+        if not hist.empty:
+            histories.append(hist)
+    episodes = (
+        pd.concat(histories, ignore_index=True)
+        if histories
+        else pd.DataFrame(columns=["run_id", "step"])
+    )
+    log.info("read %d runs and %d episode rows from %s", len(runs), len(episodes), uri)
+    return RunData(runs=runs, episodes=episodes, tracking_uri=uri, notes=notes)

@@ -1,0 +1,254 @@
+"""The report's figures, drawn with matplotlib's Agg backend (no display needed).
+
+Every curve is a mean over seeds with the min-max range over seeds shaded, so a reader sees
+both the typical run and how much seeds disagree. A figure without data still gets written,
+saying so in its own text, so the page never shows a stale image.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+from pathlib import Path  # noqa: E402
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from lcbench.report.data import RunData  # noqa: E402
+from lcbench.report.tables import METHOD_LABELS, METHODS, REWARDS  # noqa: E402
+
+COLORS = {
+    "dqn": "#d62728",
+    "rule_dqn": "#1f77b4",
+    "rules_only": "#2ca02c",
+    "keep_lane": "#7f7f7f",
+    "mobil": "#9467bd",
+}
+# The report's figure "Frequency of lane changes": training mean 64.1, testing about 10.
+REPORT_TRAIN_MEAN, REPORT_TEST_MEAN = 64.1, 10.0
+
+plt.rcParams.update({"font.size": 11, "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 100})
+
+
+def _color(method: str) -> str:
+    return COLORS.get(method, "#8c564b")
+
+
+def seed_matrix(data: RunData, runs: pd.DataFrame, metric: str, first: int | None = None):
+    """Seeds x episodes array of one metric (episode = position in step order), NaN-padded."""
+    series = []
+    for run_id in runs["run_id"]:
+        ep = data.episodes_of([run_id])
+        if metric not in ep.columns:
+            continue
+        vals = ep.sort_values("step")[metric].to_numpy(dtype=float)
+        series.append(vals[:first] if first else vals)
+    if not series:
+        return np.empty((0, 0))
+    width = max(len(s) for s in series)
+    out = np.full((len(series), width), np.nan)
+    for i, s in enumerate(series):
+        out[i, : len(s)] = s
+    return out
+
+
+def _band(ax, x, mat, color, label, marker=None):
+    with warnings.catch_warnings():
+        # A seed with fewer episodes leaves all-NaN columns; those points are simply not drawn.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(mat, axis=0)
+        lo, hi = np.nanmin(mat, axis=0), np.nanmax(mat, axis=0)
+    n = mat.shape[0]
+    ax.plot(x, mean, color=color, marker=marker, ms=4, lw=1.6, label=f"{label} (n={n} seeds)")
+    if n > 1:
+        ax.fill_between(x, lo, hi, color=color, alpha=0.18, lw=0)
+
+
+def _no_data(ax, text: str):
+    ax.text(
+        0.5,
+        0.5,
+        text,
+        ha="center",
+        va="center",
+        transform=ax.transAxes,
+        fontsize=12,
+        color="#555555",
+        wrap=True,
+    )
+
+
+def _methods_present(data: RunData, stage: str, experiment, reward, methods) -> list[str]:
+    runs = data.select(stage, experiment=experiment, reward=reward)
+    present = set(runs["method"].dropna())
+    return [m for m in methods if m in present] + sorted(present - set(methods))
+
+
+def lane_changes_train_test(
+    data: RunData,
+    path: Path,
+    *,
+    experiment,
+    reward="paper",
+    n_train: int = 10,
+    methods=METHODS,
+) -> Path:
+    """The report's figure: lane changes in the first training episodes and in the test."""
+    fig, (ax_tr, ax_te) = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    drawn = False
+    for ax, stage, first in ((ax_tr, "train", n_train), (ax_te, "test", None)):
+        for method in _methods_present(data, stage, experiment, reward, methods):
+            runs = data.select(stage, experiment=experiment, reward=reward, method=method)
+            mat = seed_matrix(data, runs, "lane_changes", first)
+            if mat.size == 0:
+                continue
+            x = np.arange(1, mat.shape[1] + 1)
+            _band(ax, x, mat, _color(method), METHOD_LABELS.get(method, method), marker="o")
+            drawn = True
+    ax_tr.axhline(
+        REPORT_TRAIN_MEAN,
+        color="k",
+        ls="--",
+        lw=1,
+        label=f"report: training mean {REPORT_TRAIN_MEAN}",
+    )
+    ax_te.axhline(
+        REPORT_TEST_MEAN, color="k", ls=":", lw=1, label=f"report: test mean ≈{REPORT_TEST_MEAN:g}"
+    )
+    ax_tr.set_title(f"Training, first {n_train} episodes")
+    ax_te.set_title("Testing (greedy policy)")
+    for ax in (ax_tr, ax_te):
+        ax.set_xlabel("episode")
+        ax.legend(fontsize=8, loc="upper right")
+        ax.set_ylim(bottom=0)
+    ax_tr.set_ylabel("lane changes per episode")
+    if not drawn:
+        _no_data(ax_tr, f"no FINISHED '{experiment}' runs in MLflow")
+    fig.suptitle("Frequency of lane changes (line: mean over seeds, band: min-max over seeds)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+TRAIN_PANELS = (
+    ("lane_changes", "lane changes per episode"),
+    ("avg_speed_mph", "average speed (MPH)"),
+    ("collisions", "collisions per episode"),
+    ("return", "episode return"),
+)
+
+
+def training_curves(
+    data: RunData, path: Path, *, experiment, reward="paper", methods=METHODS
+) -> Path:
+    """Lane changes, speed, collisions and return over all training episodes, seed bands."""
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
+    present = _methods_present(data, "train", experiment, reward, methods)
+    for ax, (metric, label) in zip(axes.ravel(), TRAIN_PANELS, strict=True):
+        drawn = False
+        for method in present:
+            runs = data.select("train", experiment=experiment, reward=reward, method=method)
+            mat = seed_matrix(data, runs, metric)
+            if mat.size == 0:
+                continue
+            _band(
+                ax,
+                np.arange(1, mat.shape[1] + 1),
+                mat,
+                _color(method),
+                METHOD_LABELS.get(method, method),
+            )
+            drawn = True
+        ax.set_ylabel(label)
+        ax.set_title(label[0].upper() + label[1:])
+        if drawn:
+            ax.legend(fontsize=8)
+        else:
+            _no_data(ax, f"no '{metric}' in FINISHED '{experiment}' training runs")
+    for ax in axes[1]:
+        ax.set_xlabel("training episode")
+    fig.suptitle("Training curves (line: mean over seeds, band: min-max over seeds)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def reward_ablation(
+    table: pd.DataFrame, path: Path, metrics, rewards=REWARDS, confidence: float = 0.95
+) -> Path:
+    """Grouped bars per reward variant, filter on vs off, with the bootstrap interval."""
+    n = len(metrics)
+    ncols = 3
+    nrows = int(np.ceil(n / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(15, 4.4 * nrows))
+    axes = np.atleast_1d(axes).ravel()
+    order = [r for r in rewards if r in set(table["reward"])] + sorted(
+        set(table["reward"]) - set(rewards)
+    )
+    x = np.arange(len(order))
+    width = 0.38
+    any_data = bool((table["n_seeds"].fillna(0) > 0).any()) if len(table) else False
+    styles = {"on": ("#1f77b4", "rule filter on"), "off": ("#d62728", "rule filter off")}
+    for ax, m in zip(axes, metrics, strict=False):
+        for k, (rule, (color, label)) in enumerate(styles.items()):
+            sub = table[(table["rules"] == rule) & (table["n_seeds"].fillna(0) > 0)]
+            sub = sub.groupby("reward").first().reindex(order)
+            est = sub[m.key].to_numpy(dtype=float)
+            lo = est - sub[f"{m.key}_lo"].to_numpy(dtype=float)
+            hi = sub[f"{m.key}_hi"].to_numpy(dtype=float) - est
+            xs = x + (k - 0.5) * width
+            ax.bar(
+                xs,
+                np.nan_to_num(est),
+                width,
+                color=color,
+                alpha=0.85,
+                label=label,
+                yerr=np.nan_to_num(np.vstack([lo, hi])),
+                capsize=3,
+            )
+            for xi, e in zip(xs, est, strict=True):
+                if np.isnan(e):
+                    ax.text(
+                        xi,
+                        0,
+                        "no runs",
+                        rotation=90,
+                        ha="center",
+                        va="bottom",
+                        fontsize=7,
+                        color="#555555",
+                    )
+        ax.set_xticks(x, order, rotation=30, ha="right")
+        ax.set_ylabel(m.label)
+        ax.set_title(m.label)
+        ax.legend(fontsize=8)
+    for ax in axes[n:]:
+        ax.axis("off")
+    if not any_data:
+        fig.text(
+            0.5,
+            0.5,
+            "no FINISHED reward-ablation runs in MLflow",
+            ha="center",
+            va="center",
+            fontsize=16,
+            color="#aa0000",
+        )
+    fig.suptitle(
+        f"Reward ablation: mean over seeds, error bar = {confidence:.0%} bootstrap interval "
+        "over seeds"
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

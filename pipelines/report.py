@@ -1,0 +1,38 @@
+"""`python -m pipelines.report`: regenerate the paper's table, figures and page from MLflow.
+
+Thin on purpose: Hydra composes conf/report.yaml against `ReportConfig`, and everything else is
+`lcbench.report.build.build_report`.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+from lcbench.report.build import ReportConfig, build_report
+
+ConfigStore.instance().store(name="report_schema", node=ReportConfig)
+
+log = logging.getLogger("lcbench.report")
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="report")
+def main(cfg: DictConfig) -> None:
+    report_cfg: ReportConfig = OmegaConf.to_object(cfg)
+    try:
+        result = build_report(report_cfg)
+    except Exception as exc:  # one clear line for the user, the traceback in the debug log
+        log.debug("report failed", exc_info=True)
+        print(f"report failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        sys.exit(1)
+    print(result.comparison.line)
+    if result.report_run_id:
+        print(f"logged to MLflow run {result.report_run_id} at {result.data.tracking_uri}")
+
+
+if __name__ == "__main__":
+    main()
