@@ -14,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.common.graphics import EnvViewer
 from highway_env.road.lane import LineType, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 
@@ -164,7 +165,11 @@ class LaneChangeEnv(AbstractEnv):
         )
         if self.render_mode == "human":
             self.render()
-        return self._observation, info
+        return self._public_observation(), info
+
+    def _public_observation(self) -> dict[str, np.ndarray]:
+        """A copy, so wrappers that convert arrays in place cannot alter the env's own state."""
+        return {key: value.copy() for key, value in self._observation.items()}
 
     # ------------------------------------------------------------------ decisions
     def step(self, action):
@@ -215,7 +220,7 @@ class LaneChangeEnv(AbstractEnv):
         info["reward_terms"] = terms
         if self.render_mode == "human":
             self.render()
-        return self._observation, reward, terminated, truncated, info
+        return self._public_observation(), reward, terminated, truncated, info
 
     def change_is_safe(self, target_lane: int) -> bool:
         """The rule filter's verdict on a change into target_lane (always safe when it is off)."""
@@ -308,7 +313,16 @@ class LaneChangeEnv(AbstractEnv):
         }
 
     def render(self):
+        """Render as highway-env does, also under SDL_VIDEODRIVER=dummy.
+
+        highway-env 1.12 disables its viewer when the dummy video driver is set, which would
+        give black frames headless; offscreen drawing needs no display, so it is re-enabled.
+        """
         self.traffic.sync_render()
+        if self.render_mode == "rgb_array":
+            if self.viewer is None:
+                self.viewer = EnvViewer(self)
+            self.viewer.enabled = True
         return super().render()
 
     def _is_terminated(self) -> bool:

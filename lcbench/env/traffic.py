@@ -48,6 +48,7 @@ class StepEvents:
 
     ego_collisions: int = 0
     traffic_collision_x: list[float] = field(default_factory=list)
+    """One entry per colliding pair of traffic vehicles: the pair's mean x."""
 
 
 def lane_of(y: np.ndarray | float, lane_width: float, lanes_count: int) -> np.ndarray:
@@ -175,7 +176,13 @@ class HighwayEnvTraffic(TrafficCore):
             self.ego.impact = None
         else:
             hits = []
-        events.traffic_collision_x = [float(v.position[0]) for v in crashed if v not in hits]
+        others = [v for v in crashed if v not in hits]
+        events.traffic_collision_x = [
+            float(a.position[0] + b.position[0]) / 2
+            for i, a in enumerate(others)
+            for b in others[i + 1 :]
+            if self._touching(a, b)
+        ]
         for vehicle in crashed:
             self._recycle(vehicle, ahead=vehicle.position[0] < self.ego.position[0])
         self._recycle_out_of_window()
