@@ -22,6 +22,7 @@ gif:
   enabled: true
   seconds: 30
   method: rule_dqn
+  fps: 10
 log_to_mlflow: true
 report_mlflow_experiment: lcbench
 

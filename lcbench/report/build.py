@@ -45,7 +45,7 @@ class GifConfig:
     seconds: float = 30.0
     method: str = "rule_dqn"
     seed: int = 12345
-    max_width: int = 720
+    fps: int = 10
 
 
 @dataclass
@@ -137,8 +137,10 @@ def _ablation_markdown(cfg: ReportConfig, table) -> str:
         to_markdown(header, rows),
     ]
     if not any_rows:
-        lines.append(f"No FINISHED `{cfg.ablation_experiment}` test runs in MLflow yet: "
-                     "every row is 'no runs'.")
+        lines.append(
+            f"No FINISHED `{cfg.ablation_experiment}` test runs in MLflow yet: "
+            "every row is 'no runs'."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -181,8 +183,10 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
         s.text(note, "note")
     sections.append(s)
     s = Section("Frequency of lane changes")
-    s.text("Lane changes per episode in the first training episodes and in the test episodes, "
-           "as in the report's figure (the report: training mean 64.1, test about 10).")
+    s.text(
+        "Lane changes per episode in the first training episodes and in the test episodes, "
+        "as in the report's figure (the report: training mean 64.1, test about 10)."
+    )
     s.image(files["lane_changes_png"], "Lane changes per episode, training vs test")
     sections.append(s)
     s = Section("Training curves")
@@ -190,8 +194,10 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
     sections.append(s)
     s = Section("Reward ablation")
     header, rows = ablation_display(ablation_tbl)
-    s.text(f"Experiment '{cfg.ablation_experiment}': every reward variant with the rule filter "
-           f"on and off. Cell: mean over seeds [{pct} bootstrap interval].")
+    s.text(
+        f"Experiment '{cfg.ablation_experiment}': every reward variant with the rule filter "
+        f"on and off. Cell: mean over seeds [{pct} bootstrap interval]."
+    )
     s.table(header, rows)
     if not (ablation_tbl["n_seeds"].fillna(0) > 0).any():
         s.text(f"No FINISHED '{cfg.ablation_experiment}' test runs in MLflow yet.", "warn")
@@ -204,8 +210,11 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
         s.image(gif_path, "Test lap rendered by highway-env (ego in green)")
     sections.append(s)
     s = Section("Files")
-    s.text("Also written next to this page and logged to the MLflow report run: "
-           + ", ".join(FILES[k] for k in FILES if k != "html") + ".")
+    s.text(
+        "Also written next to this page and logged to the MLflow report run: "
+        + ", ".join(FILES[k] for k in FILES if k != "html")
+        + "."
+    )
     sections.append(s)
     return render_page("lcbench: lane-change DQN with rule-based constraints", meta, sections)
 
@@ -214,8 +223,11 @@ def _log_report_run(cfg: ReportConfig, uri: str, out_dir: Path, files: dict[str,
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(cfg.report_mlflow_experiment)
     exp_id = exp.experiment_id if exp else client.create_experiment(cfg.report_mlflow_experiment)
-    tags = {"lcbench.stage": "report", "lcbench.experiment": cfg.paper_experiment,
-            "lcbench.ablation_experiment": cfg.ablation_experiment}
+    tags = {
+        "lcbench.stage": "report",
+        "lcbench.experiment": cfg.paper_experiment,
+        "lcbench.ablation_experiment": cfg.ablation_experiment,
+    }
     run = client.create_run(exp_id, tags=tags, run_name=f"report-{cfg.paper_experiment}")
     rid = run.info.run_id
     try:
@@ -239,8 +251,9 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     out = Path(cfg.out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     files = {k: out / v for k, v in FILES.items()}
-    data = load_runs(cfg.tracking_uri, mlflow_experiments=cfg.mlflow_experiments,
-                     progress=cfg.progress)
+    data = load_runs(
+        cfg.tracking_uri, mlflow_experiments=cfg.mlflow_experiments, progress=cfg.progress
+    )
     boot = cfg.bootstrap
 
     pstats = _stats(data, experiment=cfg.paper_experiment, reward=cfg.paper_reward)
@@ -250,11 +263,15 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     ptable.to_csv(files["paper_csv"], index=False)
     pstats.sort_values(["method", "seed"]).to_csv(files["paper_seeds_csv"], index=False)
     header, rows = paper_display(ptable)
-    files["paper_tex"].write_text(to_latex(
-        header, rows,
-        caption=f"Test metrics per method: mean over seeds [{boot.confidence:.0%} bootstrap "
-                "interval]; Paper = the report's values. " + comparison.line,
-        label="tab:paper"))
+    files["paper_tex"].write_text(
+        to_latex(
+            header,
+            rows,
+            caption=f"Test metrics per method: mean over seeds [{boot.confidence:.0%} bootstrap "
+            "interval]; Paper = the report's values. " + comparison.line,
+            label="tab:paper",
+        )
+    )
 
     astats = _stats(data, experiment=cfg.ablation_experiment, method=cfg.ablation_methods)
     atable = ablation_table(astats, boot, rewards=cfg.rewards)
@@ -262,12 +279,27 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     atable.to_csv(files["ablation_csv"], index=False)
 
     figures.lane_changes_train_test(
-        data, files["lane_changes_png"], experiment=cfg.paper_experiment,
-        reward=cfg.paper_reward, n_train=cfg.train_episodes_in_figure, methods=cfg.methods)
-    figures.training_curves(data, files["training_png"], experiment=cfg.paper_experiment,
-                            reward=cfg.paper_reward, methods=cfg.methods)
-    figures.reward_ablation(atable, files["ablation_png"], ABLATION_METRICS,
-                            rewards=cfg.rewards, confidence=boot.confidence)
+        data,
+        files["lane_changes_png"],
+        experiment=cfg.paper_experiment,
+        reward=cfg.paper_reward,
+        n_train=cfg.train_episodes_in_figure,
+        methods=cfg.methods,
+    )
+    figures.training_curves(
+        data,
+        files["training_png"],
+        experiment=cfg.paper_experiment,
+        reward=cfg.paper_reward,
+        methods=cfg.methods,
+    )
+    figures.reward_ablation(
+        atable,
+        files["ablation_png"],
+        ABLATION_METRICS,
+        rewards=cfg.rewards,
+        confidence=boot.confidence,
+    )
 
     if files["gif"].exists():
         files["gif"].unlink()
@@ -275,7 +307,8 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     if gif_path is None:
         files["gif"] = None
     files["html"].write_text(
-        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note))
+        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note)
+    )
     rid = _log_report_run(cfg, data.tracking_uri, out, files) if cfg.log_to_mlflow else None
     log.info("report written to %s%s", out, f" and logged to run {rid}" if rid else "")
     return ReportResult(out, files, ptable, atable, comparison, gif_note, rid, data)

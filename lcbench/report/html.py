@@ -39,7 +39,7 @@ class Section:
 
     def text(self, s: str, cls: str | None = None) -> Section:
         c = f' class="{cls}"' if cls else ""
-        self.parts.append(f"<p{c}>{html.escape(s)}</p>")
+        self.parts.append(f"<p{c}>{html.escape(s, quote=False)}</p>")
         return self
 
     def table(self, header: list[str], rows: list[list[str]], paper_cols=()) -> Section:
@@ -55,7 +55,7 @@ class Section:
                 if c in ("no runs", "n/a"):
                     cls.append("missing")
                 attr = f' class="{" ".join(cls)}"' if cls else ""
-                out.append(f"<td{attr}>{html.escape(str(c))}</td>")
+                out.append(f"<td{attr}>{html.escape(str(c), quote=False)}</td>")
             out.append("</tr>")
         out.append("</tbody></table>")
         self.parts.append("".join(out))

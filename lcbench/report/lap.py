@@ -1,8 +1,9 @@
 """A short GIF of a test lap, so a reader sees the behaviour the numbers describe.
 
-The policy is any `Callable[[obs], int]`; the report gets the greedy policy of a rule-based
-DQN run from `lcbench.agents.load_greedy_policy` and falls back to a fixed policy (saying so)
-when there is none. Frames come from highway-env's `rgb_array` rendering, headless.
+The policy is any `Callable[[obs], int]`; the report takes the greedy policy of a rule-based
+DQN run from `lcbench.agents.load_greedy_policy` and falls back to a fixed keep-lane policy,
+saying so on the page, when there is none. The frames are written by the environment's own
+`lcbench.env.video.record_episode` (highway-env `rgb_array` rendering, headless).
 """
 
 from __future__ import annotations
@@ -13,9 +14,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-from tqdm.auto import tqdm
-
 log = logging.getLogger(__name__)
 
 Policy = Callable[[object], int]
@@ -23,9 +21,7 @@ Policy = Callable[[object], int]
 
 @dataclass
 class LapClip:
-    path: Path | None
-    seconds: float
-    frames: int
+    path: Path
     description: str
 
 
@@ -34,71 +30,17 @@ def keep_lane_policy(obs) -> int:
     return 0
 
 
-def _downscale(frame: np.ndarray, max_width: int) -> np.ndarray:
-    h, w = frame.shape[:2]
-    if w <= max_width:
-        return frame
-    step = int(np.ceil(w / max_width))
-    return frame[::step, ::step]
-
-
-def collect_frames(
-    env, policy: Policy, *, seconds: float = 30.0, seed: int = 0, progress: bool = True
-) -> tuple[list[np.ndarray], list[float]]:
-    """Step the env with the policy until `seconds` of simulated time; a frame per decision.
-
-    Returns frames and the simulated time each one lasts, so the GIF plays in real time even
-    though decision periods differ in length.
-    """
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-    obs, info = env.reset(seed=seed)
-    frames, durations = [env.render()], []
-    t_prev = float(info.get("time_s", 0.0))
-    bar = tqdm(total=round(seconds), desc="rendering test lap (s)", disable=not progress)
-    while True:
-        obs, _, terminated, truncated, info = env.step(int(policy(obs)))
-        t = float(info.get("time_s", t_prev + 1.0))
-        durations.append(max(t - t_prev, 0.05))
-        bar.update(min(round(t) - round(t_prev), max(0, round(seconds) - bar.n)))
-        t_prev = t
-        frames.append(env.render())
-        if terminated or truncated or t >= seconds:
-            break
-    durations.append(durations[-1] if durations else 1.0)
-    bar.close()
-    return frames, durations
-
-
-def write_gif(
-    frames: list[np.ndarray], durations_s: list[float], path: Path, max_width: int = 720
-) -> Path:
-    """GIF with per-frame durations (ms), looping forever."""
-    import imageio.v3 as iio
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    small = [_downscale(np.asarray(f, dtype=np.uint8), max_width) for f in frames]
-    iio.imwrite(
-        path,
-        np.stack(small),
-        extension=".gif",
-        duration=[int(round(d * 1000)) for d in durations_s],
-        loop=0,
-    )
-    return path
-
-
 def _policy_run(cfg, data):
     """The lowest-seed FINISHED training run of the clip's method, preferring the paper sweep."""
     for experiment in (cfg.paper_experiment, None):
         runs = data.select("train", experiment=experiment, method=cfg.gif.method)
         if not runs.empty:
-            return runs.sort_values("seed").iloc[0]
+            return runs.sort_values("seed").iloc[0].to_dict()
     return None
 
 
-def _run_env_config(tracking_uri: str, run_id: str | None, rules_on: bool) -> dict:
-    """The env config of the run (its `env.*` params that the env knows), rule filter as used."""
+def run_env_config(tracking_uri: str, run_id: str | None, rules_on: bool) -> dict:
+    """The env config a run used (its `env.*` params the env knows), with its rule filter."""
     from lcbench.env import LaneChangeEnv
 
     defaults = LaneChangeEnv.default_config()
@@ -122,8 +64,9 @@ def _run_env_config(tracking_uri: str, run_id: str | None, rules_on: bool) -> di
 
 
 def render_clip(cfg, data, path: Path) -> LapClip:
-    """Render cfg.gif.seconds of a test lap of cfg.gif.method, or of the fallback policy."""
-    from lcbench.env import LaneChangeEnv
+    """Record cfg.gif.seconds of a test lap of cfg.gif.method, or of the fallback policy."""
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    from lcbench.env.video import record_episode
 
     run = _policy_run(cfg, data)
     policy, reason = None, ""
@@ -138,23 +81,27 @@ def render_clip(cfg, data, path: Path) -> LapClip:
             reason = f"the policy of run {run['run_id']} could not be loaded ({exc})"
             log.warning("falling back to keep-lane for the clip: %s", reason)
     rules_on = cfg.gif.method != "dqn"
-    env_cfg = _run_env_config(data.tracking_uri, None if run is None else run["run_id"], rules_on)
-    env = LaneChangeEnv(config=env_cfg, render_mode="rgb_array")
-    try:
-        frames, durations = collect_frames(
-            env, policy or keep_lane_policy, seconds=cfg.gif.seconds, seed=cfg.gif.seed,
-            progress=cfg.progress)
-    finally:
-        env.close()
-    write_gif(frames, durations, path, max_width=cfg.gif.max_width)
-    sim_s = float(sum(durations[:-1]))
+    env_cfg = run_env_config(data.tracking_uri, None if run is None else run["run_id"], rules_on)
+    log.info("recording %.0f s of a test lap to %s", cfg.gif.seconds, path)
+    record_episode(
+        policy or keep_lane_policy,
+        path,
+        config=env_cfg,
+        seed=cfg.gif.seed,
+        max_seconds=cfg.gif.seconds,
+        fps=cfg.gif.fps,
+    )
+    filt = "on" if rules_on else "off"
     if policy is not None:
-        desc = (f"Greedy policy of {cfg.gif.method} training run {run['run_id']} "
-                f"(seed {run['seed']}), rule filter {'on' if rules_on else 'off'}, "
-                f"first {sim_s:.0f} s of a test lap (episode seed {cfg.gif.seed}), "
-                "one frame per decision, played in simulated time.")
+        desc = (
+            f"Greedy policy of {cfg.gif.method} training run {run['run_id']} "
+            f"(seed {run['seed']}), rule filter {filt}: the first {cfg.gif.seconds:g} s of "
+            f"a test lap (episode seed {cfg.gif.seed}), played in simulated time."
+        )
     else:
-        desc = (f"FALLBACK: {reason}. This clip shows the keep-lane policy (always action 0) "
-                f"with the rule filter {'on' if rules_on else 'off'}, not a learned policy: "
-                f"first {sim_s:.0f} s of a lap (episode seed {cfg.gif.seed}).")
-    return LapClip(Path(path), sim_s, len(frames), desc)
+        desc = (
+            f"FALLBACK: {reason}. This clip shows the keep-lane policy (always action 0) "
+            f"with the rule filter {filt}, not a learned policy: the first "
+            f"{cfg.gif.seconds:g} s of a lap (episode seed {cfg.gif.seed})."
+        )
+    return LapClip(Path(path), desc)

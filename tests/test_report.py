@@ -1,0 +1,269 @@
+"""The report stage on a small real MLflow SQLite store with known values.
+
+The store is written through the real MlflowClient with the contract's tag and metric names;
+every number the report prints is then checked against the value the fixture put in.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mlflow.entities import Metric
+from mlflow.tracking import MlflowClient
+
+from lcbench.report.build import GifConfig, ReportConfig, build_report
+from lcbench.report.tables import BootstrapConfig
+
+REPO = Path(__file__).resolve().parents[1]
+SEEDS = (0, 1, 2)
+N_TEST, N_TRAIN, EPISODE_M = 10, 12, 5000.0
+
+
+def _log_run(client, exp_id, tags, metrics, status="FINISHED", start_time=None):
+    """One run; `metrics` maps a key to per-episode values (step = episode index)."""
+    run = client.create_run(exp_id, tags=tags, start_time=start_time)
+    rid = run.info.run_id
+    batch = [
+        Metric(key, float(v), 1_000 + step, step)
+        for key, values in metrics.items()
+        for step, v in enumerate(values)
+    ]
+    for i in range(0, len(batch), 900):
+        client.log_batch(rid, metrics=batch[i : i + 900])
+    if status != "RUNNING":
+        client.set_terminated(rid, status)
+    return rid
+
+
+def _tags(method, reward, rules, seed, stage, experiment, train_run_id=None):
+    tags = {
+        "lcbench.method": method,
+        "lcbench.reward": reward,
+        "lcbench.rules": rules,
+        "lcbench.seed": str(seed),
+        "lcbench.stage": stage,
+        "lcbench.experiment": experiment,
+    }
+    if train_run_id:
+        tags["lcbench.train_run_id"] = train_run_id
+    return tags
+
+
+# Known per-seed test values. dqn: speed 40+s, 30+s lane changes, 8-s collision episodes (one
+# collision each) -> safety (2+s)/10, collisions/100 km = (8-s)/50 km*100. rule_dqn: speed 45+s,
+# 8+s lane changes, 2-s collision episodes -> safety (8+s)/10. rules_only: 44, 5, safety 1.
+KNOWN = {
+    "dqn": {"speed": lambda s: 40 + s, "lanes": lambda s: 30 + s, "crash_eps": lambda s: 8 - s},
+    "rule_dqn": {"speed": lambda s: 45 + s, "lanes": lambda s: 8 + s, "crash_eps": lambda s: 2 - s},
+    "rules_only": {"speed": lambda s: 44, "lanes": lambda s: 5, "crash_eps": lambda s: 0},
+}
+
+
+def _test_metrics(method, seed, chain=0.0):
+    k = KNOWN[method]
+    crashes = [1 if ep < k["crash_eps"](seed) else 0 for ep in range(N_TEST)]
+    return {
+        "test/avg_speed_mph": [k["speed"](seed)] * N_TEST,
+        "test/lane_changes": [k["lanes"](seed)] * N_TEST,
+        "test/collisions": crashes,
+        "test/chain_collisions": [chain] * N_TEST,
+        "test/distance_m": [EPISODE_M] * N_TEST,
+        "test/return": [10.0] * N_TEST,
+    }
+
+
+def _train_metrics(method, seed):
+    base = 60.0 if method == "dqn" else 50.0
+    return {
+        "train/lane_changes": [base - ep + seed for ep in range(N_TRAIN)],
+        "train/avg_speed_mph": [30.0 + ep for ep in range(N_TRAIN)],
+        "train/collisions": [1.0] * N_TRAIN,
+        "train/return": [float(ep) for ep in range(N_TRAIN)],
+        "train/epsilon": [0.99**ep for ep in range(N_TRAIN)],
+        "train/decisions": [300.0] * N_TRAIN,
+        "train/rule_vetoes": [0.0] * N_TRAIN,
+        "train/chain_collisions": [0.0] * N_TRAIN,
+        "train/distance_m": [EPISODE_M] * N_TRAIN,
+    }
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mlflow")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("lcbench", artifact_location=(root / "art").as_uri())
+    # An older duplicate of dqn seed 0 with absurd values: the newer run must win.
+    _log_run(client, exp_id, _tags("dqn", "paper", "off", 0, "test", "paper_table"),
+             {"test/avg_speed_mph": [1.0] * N_TEST}, start_time=1)
+    for method, rules in (("dqn", "off"), ("rule_dqn", "on")):
+        for s in SEEDS:
+            tr = _log_run(client, exp_id, _tags(method, "paper", rules, s, "train", "paper_table"),
+                          _train_metrics(method, s))
+            _log_run(client, exp_id, _tags(method, "paper", rules, s, "test", "paper_table", tr),
+                     _test_metrics(method, s))
+    for s in SEEDS:
+        _log_run(client, exp_id, _tags("rules_only", "paper", "on", s, "test", "paper_table"),
+                 _test_metrics("rules_only", s))
+    # Unfinished runs must not count.
+    bad = {"test/avg_speed_mph": [99.0] * N_TEST, "test/lane_changes": [999.0] * N_TEST}
+    _log_run(client, exp_id, _tags("rule_dqn", "paper", "on", 7, "test", "paper_table"), bad,
+             status="RUNNING")
+    _log_run(client, exp_id, _tags("keep_lane", "paper", "off", 0, "test", "paper_table"), bad,
+             status="FAILED")
+    # A step logged twice (resume): the later value counts.
+    rid = client.search_runs([exp_id], "tags.`lcbench.method` = 'rule_dqn' and "
+                             "tags.`lcbench.stage` = 'test' and tags.`lcbench.seed` = '0' and "
+                             "attributes.status = 'FINISHED'")[0].info.run_id
+    client.log_batch(rid, metrics=[Metric("test/lane_changes", 500.0, 500, 0)])
+    client.log_batch(rid, metrics=[Metric("test/lane_changes", 8.0, 5_000, 0)])
+    # Reward ablation: two variants with data, chain collisions 0.5 (on) / 2.0 (off) per episode.
+    for reward in ("paper", "chain_collision"):
+        for method, rules, chain in (("rule_dqn", "on", 0.5), ("dqn", "off", 2.0)):
+            for s in (0, 1):
+                _log_run(client, exp_id,
+                         _tags(method, reward, rules, s, "test", "reward_ablation"),
+                         _test_metrics(method, s, chain=chain))
+    return uri
+
+
+@pytest.fixture(scope="module")
+def report(store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    cfg = ReportConfig(
+        tracking_uri=store, out_dir=str(out), progress=False,
+        bootstrap=BootstrapConfig(n_resamples=2000, seed=0),
+        gif=GifConfig(enabled=True, seconds=3.0),
+    )
+    return build_report(cfg)
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_every_file_is_written(report):
+    for rel in ("paper_table.md", "paper_table.csv", "paper_table.tex", "ablation_table.md",
+                "ablation_table.csv", "index.html", "figures/lane_changes_train_test.png",
+                "figures/training_curves.png", "figures/reward_ablation.png",
+                "figures/test_lap.gif"):
+        path = report.out_dir / rel
+        assert path.exists() and path.stat().st_size > 0, rel
+
+
+def test_paper_table_numbers_match_the_store(report):
+    rows = {r["method"]: r for r in _rows(report.out_dir / "paper_table.csv")}
+    assert list(rows) == ["dqn", "rule_dqn", "rules_only", "keep_lane", "mobil"]
+    for col in ("avg_speed_mph", "avg_speed_mph_lo", "avg_speed_mph_hi", "paper_avg_speed_mph",
+                "lane_changes", "safety_rate", "collisions_per_100km", "n_seeds"):
+        assert col in rows["dqn"]
+    dqn, rule = rows["dqn"], rows["rule_dqn"]
+    assert int(dqn["n_seeds"]) == 3 and int(rule["n_seeds"]) == 3
+    assert float(dqn["avg_speed_mph"]) == pytest.approx(41.0)
+    assert float(dqn["lane_changes"]) == pytest.approx(31.0)
+    assert float(dqn["safety_rate"]) == pytest.approx(0.3)
+    assert float(dqn["collisions_per_100km"]) == pytest.approx(14.0)
+    assert float(rule["avg_speed_mph"]) == pytest.approx(46.0)
+    assert float(rule["lane_changes"]) == pytest.approx(9.0)  # the resumed step's later value
+    assert float(rule["safety_rate"]) == pytest.approx(0.9)
+    assert float(rule["collisions_per_100km"]) == pytest.approx(2.0)
+    # Interval over seeds 40, 41, 42: bounded by the extreme seeds, containing the mean.
+    assert 40.0 <= float(dqn["avg_speed_mph_lo"]) < 41.0 < float(dqn["avg_speed_mph_hi"]) <= 42
+    assert float(dqn["paper_avg_speed_mph"]) == 46 and float(rule["paper_lane_changes"]) == 8.8
+    ro = rows["rules_only"]
+    assert float(ro["safety_rate"]) == 1.0 and float(ro["safety_rate_lo"]) == 1.0
+    assert int(rows["keep_lane"]["n_seeds"]) == 0 and rows["keep_lane"]["avg_speed_mph"] == ""
+
+
+def test_paper_markdown_and_latex(report):
+    md = (report.out_dir / "paper_table.md").read_text()
+    assert "| Keep lane | 0 | no runs |" in md
+    assert "| DQN | 3 | 41.0 [" in md and "| 46 |" in md and "36.20" in md
+    assert "Does rule-based DQN beat DQN? Yes" in md
+    # Safety difference is +0.6 on every seed: a zero-width paired interval.
+    assert "Safety rate +0.60 [+0.60, +0.60]" in md and "paired by seed, n=3" in md
+    tex = (report.out_dir / "paper_table.tex").read_text()
+    assert r"\begin{tabular}" in tex and r"Rule-based DQN & 3 & 46.0" in tex
+    assert tex.count(r"\\") == 5 + 1
+
+
+def test_comparison_intervals(report):
+    d = report.comparison.diffs
+    assert report.comparison.paired and report.comparison.n == 3
+    assert d["avg_speed_mph"].estimate == pytest.approx(5.0) and d["avg_speed_mph"].width == 0
+    assert d["lane_changes"].estimate == pytest.approx(-22.0)
+    assert d["safety_rate"].excludes_zero()
+
+
+def test_ablation_table(report):
+    rows = _rows(report.out_dir / "ablation_table.csv")
+    assert len(rows) == 12  # 6 reward variants x filter on/off, missing ones kept
+    by = {(r["reward"], r["rules"]): r for r in rows}
+    on, off = by[("chain_collision", "on")], by[("chain_collision", "off")]
+    assert on["method"] == "rule_dqn" and int(on["n_seeds"]) == 2
+    assert float(on["chain_collisions"]) == pytest.approx(0.5)
+    assert float(off["chain_collisions"]) == pytest.approx(2.0)
+    assert float(off["safety_rate"]) == pytest.approx(0.25)
+    assert int(by[("speed_only", "on")]["n_seeds"]) == 0
+    md = (report.out_dir / "ablation_table.md").read_text()
+    assert md.count("no runs") >= 8 * 5 and "Chain collisions / episode" in md
+
+
+def test_html_is_self_contained(report):
+    page = (report.out_dir / "index.html").read_text()
+    assert page.count("data:image/png;base64,") == 3
+    assert "data:image/gif;base64," in page
+    assert "<script" not in page and "<link" not in page and "src=\"http" not in page
+    assert "Does rule-based DQN beat DQN?" in page
+    # The fixture has no checkpoint, so the clip must say it is the fallback.
+    assert "FALLBACK" in page and "FALLBACK" in report.gif_note
+    assert "older duplicate run" in page
+
+
+def test_report_run_logged_to_mlflow(report, store):
+    client = MlflowClient(tracking_uri=store)
+    run = client.get_run(report.report_run_id)
+    assert run.info.status == "FINISHED" and run.data.tags["lcbench.stage"] == "report"
+    top = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"index.html", "paper_table.md", "paper_table.csv", "ablation_table.md"} <= top
+    figs = {a.path for a in client.list_artifacts(run.info.run_id, "figures")}
+    assert "figures/training_curves.png" in figs and "figures/test_lap.gif" in figs
+
+
+def test_empty_store_reports_missing_data(tmp_path):
+    cfg = ReportConfig(tracking_uri=f"sqlite:///{tmp_path / 'empty.db'}",
+                       out_dir=str(tmp_path / "out"), progress=False, log_to_mlflow=False,
+                       gif=GifConfig(enabled=False))
+    res = build_report(cfg)
+    md = (res.out_dir / "paper_table.md").read_text()
+    assert "not computed" in md and md.count("no runs") == 5 * 4
+    page = (res.out_dir / "index.html").read_text()
+    assert "No FINISHED 'reward_ablation' test runs" in page
+    assert not (res.out_dir / "figures" / "test_lap.gif").exists()
+
+
+def _cli(*args, env_extra=None):
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "pipelines.report", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_reads_tracking_uri_from_environment(store, tmp_path):
+    out = tmp_path / "cli"
+    proc = _cli(f"out_dir={out}", "gif.enabled=false", "log_to_mlflow=false",
+                "bootstrap.n_resamples=500", env_extra={"MLFLOW_TRACKING_URI": store})
+    assert proc.returncode == 0, proc.stderr
+    assert "Does rule-based DQN beat DQN? Yes" in proc.stdout
+    assert (out / "index.html").exists()
+
+
+def test_cli_rejects_a_misspelt_key(tmp_path):
+    proc = _cli(f"out_dir={tmp_path}", "bootstrp.seed=1")
+    assert proc.returncode != 0
+    assert "bootstrp" in proc.stderr
