@@ -1,0 +1,691 @@
+"""A vectorised traffic core: highway-env's IDM/MOBIL vehicles as numpy arrays.
+
+`HighwayEnvTraffic` steps one Python `IDMVehicle` object per car, and `Road.neighbour_vehicles`
+scans every car for every car, so a lap costs tens of seconds. `FastTraffic` keeps the same
+vehicles as rows of arrays and reproduces, operation for operation, what highway-env does on a
+straight multi-lane road:
+
+- `IDMVehicle.act`: MOBIL `change_lane_policy` (timer, side lanes, the abort rule, politeness,
+  minimum gain, maximum imposed braking), `ControlledVehicle.steering_control`, IDM
+  `acceleration` / `desired_gap` (projected), the min over current and target lane during a
+  change, the ACC_MAX clip;
+- `Vehicle.step`: the kinematic bicycle model, the MAX_SPEED clip, collision impacts, the
+  closest-lane update; `IDMVehicle.step`'s timer;
+- `Road.step`'s collisions: the same circle pre-check (pairs in list order) and separating-axis
+  test, with highway-env's own `are_polygons_intersecting` deciding every pair with the ego.
+
+Row 0 is the ego, whose state is copied from the ego `Vehicle` (the env drives it); rows 1.. are
+the traffic in the order `Road.vehicles` would hold them, so sequential rules (the abort rule,
+impacts, recycling) see the same order, and the same seed gives the same lap as the stock core
+up to float rounding.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from highway_env import utils
+from highway_env.road.lane import AbstractLane, StraightLane
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from lcbench.env.traffic import StepEvents, TrafficCore, TrafficParams, TrafficSnapshot, lane_of
+
+_FIELDS = ("x", "y", "h", "v", "tv", "delta", "timer", "ix", "iy", "length", "width", "diag")
+_INT_FIELDS = ("lane", "tlane", "uid")
+_LANE_KEY_SPAN = 1.0e6
+"""Lane offset of the sort key lane * span + x; larger than any x on the road."""
+
+
+def _not_zero(a: np.ndarray, eps: float = 1e-2) -> np.ndarray:
+    """`utils.not_zero`, elementwise."""
+    return np.where(np.abs(a) > eps, a, np.where(a >= 0, eps, -eps))
+
+
+class FastTraffic(TrafficCore):
+    """Same traffic as `HighwayEnvTraffic`, simulated with a few numpy calls per step."""
+
+    def __init__(self, road: Road, params: TrafficParams, rng: np.random.Generator):
+        super().__init__(road, params, rng)
+        self._read_road(road)
+        idm = IDMVehicle
+        self.acc_max = float(idm.ACC_MAX)
+        self.comfort_acc = float(idm.COMFORT_ACC_MAX)
+        self.d0 = float(idm.DISTANCE_WANTED)
+        self.tau = float(idm.TIME_WANTED)
+        self.sqrt_ab2 = 2 * np.sqrt(-idm.COMFORT_ACC_MAX * idm.COMFORT_ACC_MIN)
+        self.politeness = float(idm.POLITENESS)
+        self.min_gain = float(idm.LANE_CHANGE_MIN_ACC_GAIN)
+        self.max_braking = float(idm.LANE_CHANGE_MAX_BRAKING_IMPOSED)
+        self.change_delay = float(idm.LANE_CHANGE_DELAY)
+        self.kp_lateral = float(idm.KP_LATERAL)
+        self.kp_heading = float(idm.KP_HEADING)
+        self.tau_pursuit = float(idm.TAU_PURSUIT)
+        self.max_steering = float(idm.MAX_STEERING_ANGLE)
+        self._missing = 0
+        self._next_uid = 1
+        self._snap: TrafficSnapshot | None = None
+        self._render: dict[int, IDMVehicle] = {}
+        self._pairs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._resize(0)
+
+    # ------------------------------------------------------------------ road geometry
+    def _read_road(self, road: Road) -> None:
+        """The straight parallel lanes of the road's single segment; anything else is refused."""
+        graph = road.network.graph
+        segments = [(a, b) for a in graph for b in graph[a]]
+        if len(segments) != 1:
+            raise ValueError("FastTraffic needs a road of exactly one straight segment")
+        self.segment = segments[0]
+        lanes: list[AbstractLane] = graph[self.segment[0]][self.segment[1]]
+        for lane in lanes:
+            if not isinstance(lane, StraightLane) or lane.heading != lanes[0].heading:
+                raise ValueError("FastTraffic needs straight parallel lanes")
+            if lane.start[0] != lanes[0].start[0] or lane.length != lanes[0].length:
+                raise ValueError("FastTraffic needs lanes with a common start and length")
+            if lane.direction[0] != 1.0 or lane.direction[1] != 0.0:
+                raise ValueError("FastTraffic needs lanes along +x")
+        self.lanes = lanes
+        self.n_lanes = len(lanes)
+        self.lane_y = np.array([lane.start[1] for lane in lanes], dtype=float)
+        self.lane_width = np.array([lane.width for lane in lanes], dtype=float)
+        self.band_half = self.lane_width / 2 + 1.0  # on_lane(margin=1) in neighbour_vehicles
+        self.x0 = float(lanes[0].start[0])
+        self.lane_length = float(lanes[0].length)
+        self.lane_heading = float(lanes[0].heading)
+        limits = [lane.speed_limit for lane in lanes]
+        self.speed_limit = np.array([np.inf if s is None else s for s in limits], dtype=float)
+
+    # ------------------------------------------------------------------ rows
+    def _resize(self, n: int) -> None:
+        for name in _FIELDS:
+            setattr(self, name, np.zeros(n))
+        for name in _INT_FIELDS:
+            setattr(self, name, np.zeros(n, dtype=np.int64))
+        self.pending = np.zeros(n, dtype=bool)
+
+    def _append(self, rows: dict[str, list]) -> None:
+        count = len(rows["x"])
+        rows = {**rows, "uid": list(range(self._next_uid, self._next_uid + count))}
+        self._next_uid += count
+        defaults = {"ix": 0.0, "iy": 0.0}
+        for name in _FIELDS + _INT_FIELDS:
+            values = rows.get(name, [defaults.get(name, 0.0)] * count)
+            old = getattr(self, name)
+            setattr(self, name, np.concatenate([old, np.asarray(values, dtype=old.dtype)]))
+        self.pending = np.concatenate([self.pending, np.zeros(count, dtype=bool)])
+        self._snap = None
+
+    def _delete(self, row: int) -> None:
+        for name in _FIELDS + _INT_FIELDS + ("pending",):
+            setattr(self, name, np.delete(getattr(self, name), row))
+        self._snap = None
+
+    def _traffic_rows(self, cars: list[tuple[float, int, float, float, float]]) -> dict:
+        """Rows for new IDM vehicles (x, lane, speed, desired, timer) at their lane centre."""
+        positions = [self.lanes[lane].position(x, 0.0) for x, lane, _, _, _ in cars]
+        y = np.array([float(p[1]) for p in positions])
+        lanes = self._closest_lane(y).tolist()
+        rows = {
+            "x": [float(p[0]) for p in positions],
+            "y": y.tolist(),
+            "h": [self.lane_heading] * len(cars),
+            "v": [speed for _, _, speed, _, _ in cars],
+            "tv": [desired if desired else speed for _, _, speed, desired, _ in cars],
+            "timer": [timer for *_, timer in cars],
+            "lane": lanes,
+            "tlane": [lane for _, lane, _, _, _ in cars],
+        }
+        return self._with_shape(rows, IDMVehicle)
+
+    @staticmethod
+    def _with_shape(rows: dict, cls: type[Vehicle]) -> dict:
+        count = len(rows["x"])
+        rows.setdefault("delta", [float(getattr(cls, "DELTA", IDMVehicle.DELTA))] * count)
+        rows["length"] = [float(cls.LENGTH)] * count
+        rows["width"] = [float(cls.WIDTH)] * count
+        rows["diag"] = [float(np.sqrt(cls.LENGTH**2 + cls.WIDTH**2))] * count
+        return rows
+
+    def _closest_lane(self, y: np.ndarray) -> np.ndarray:
+        """`RoadNetwork.get_closest_lane_index` on parallel straight lanes (first lane on ties)."""
+        return np.abs(y[:, None] - self.lane_y[None, :]).argmin(axis=1)
+
+    def _set_ego_row(self) -> None:
+        ego = self.ego
+        self.x[0] = ego.position[0]
+        self.y[0] = ego.position[1]
+        self.h[0] = ego.heading
+        self.v[0] = ego.speed
+        self.tv[0] = getattr(ego, "target_speed", 0)
+        self.lane[0] = ego.lane_index[2]
+        target = getattr(ego, "target_lane_index", None)
+        # Only ControlledVehicles count in the abort rule; -1 matches no lane.
+        controlled = isinstance(ego, ControlledVehicle) and target is not None
+        self.tlane[0] = target[2] if controlled else -1
+
+    def _start(self, ego: Vehicle) -> None:
+        self.ego = ego
+        self._resize(0)
+        self._render = {}
+        ego_row = {"x": [0.0], "y": [0.0], "h": [0.0], "v": [0.0], "tv": [0.0], "timer": [0.0]}
+        ego_row["lane"] = ego_row["tlane"] = [0]
+        ego_row = self._with_shape(ego_row, type(ego))
+        ego_row["length"], ego_row["width"] = [float(ego.LENGTH)], [float(ego.WIDTH)]
+        ego_row["diag"] = [float(ego.diagonal)]
+        self._append(ego_row)
+        self._set_ego_row()
+
+    # ------------------------------------------------------------------ TrafficCore
+    def populate(self, ego: Vehicle) -> None:
+        self._start(ego)
+        self._missing = 0
+        ego_x, ego_speed = float(ego.position[0]), float(ego.speed)
+        cars = []
+        for x, lane, desired in self._initial_slots(ego_x):
+            initial = desired if x > ego_x else min(desired, 0.5 * desired + ego_speed)
+            cars.append((x, lane, initial, desired, self._timer()))
+        if cars:
+            self._append(self._traffic_rows(cars))
+
+    def place(self, vehicles: list[tuple[float, int, float, float]]) -> None:
+        self._start(self.ego)
+        cars = [(x, lane, speed, desired, self._timer()) for x, lane, speed, desired in vehicles]
+        if cars:
+            self._append(self._traffic_rows(cars))
+
+    def load_vehicles(self, ego: Vehicle, vehicles: list[ControlledVehicle]) -> None:
+        """Copy the state of highway-env vehicles (an arbitrary scene) into the rows."""
+        self._start(ego)
+        rows: dict[str, list] = {
+            name: [] for name in ("x", "y", "h", "v", "tv", "lane", "tlane", "timer", "delta")
+        }
+        for vehicle in vehicles:
+            rows["x"].append(float(vehicle.position[0]))
+            rows["y"].append(float(vehicle.position[1]))
+            rows["h"].append(float(vehicle.heading))
+            rows["v"].append(float(vehicle.speed))
+            rows["tv"].append(float(vehicle.target_speed))
+            rows["lane"].append(int(vehicle.lane_index[2]))
+            rows["tlane"].append(int(vehicle.target_lane_index[2]))
+            rows["timer"].append(float(vehicle.timer))
+            rows["delta"].append(float(vehicle.DELTA))
+        if vehicles:
+            self._append(self._with_shape(rows, IDMVehicle))
+
+    def _timer(self) -> float:
+        return float(self.rng.uniform(0.0, IDMVehicle.LANE_CHANGE_DELAY))
+
+    @property
+    def count(self) -> int:
+        """Number of traffic vehicles."""
+        return len(self.x) - 1
+
+    def step(self, dt: float) -> StepEvents:
+        ego = self.ego
+        ego.act()
+        self._set_ego_row()
+        acceleration, steering = self.decide()
+        self._integrate(acceleration, steering, dt)
+        ego.step(dt)
+        self._set_ego_row()
+        self._snap = None
+        crashed = self._collide(dt)
+        return self._resolve(crashed)
+
+    # ------------------------------------------------------------------ decisions
+    def _neighbours(self, qrow: np.ndarray, qlane: np.ndarray, need_rear: bool = True):
+        """Front and rear rows (-1 when none) of each query (row, lane), as neighbour_vehicles.
+
+        A vehicle is on a lane when its centre is within half a lane width plus 1 m of the lane
+        centre, so one mid lane-change is seen in both lanes.
+        """
+        x = self.x
+        on = np.abs(self.y[:, None] - self.lane_y[None, :]) <= self.band_half[None, :]
+        rows, lanes = np.nonzero(on)
+        keys = lanes * _LANE_KEY_SPAN + x[rows]
+        order = np.argsort(keys, kind="stable")
+        skeys = keys[order]
+        srows = np.append(rows[order], -2)
+        slanes = np.append(lanes[order], -2)
+        pos = np.searchsorted(skeys, qlane * _LANE_KEY_SPAN + x[qrow], side="left")
+        fpos = pos + (srows[pos] == qrow)
+        front = np.where(slanes[fpos] == qlane, srows[fpos], -1)
+        if not need_rear:
+            return front, None
+        rpos = pos - 1
+        rear = np.where((rpos >= 0) & (slanes[rpos] == qlane), srows[rpos], -1)
+        return front, rear
+
+    def _idm(self, e: np.ndarray, f: np.ndarray, delta: np.ndarray, k: dict) -> np.ndarray:
+        """IDMVehicle.acceleration of rows e behind rows f (-1: none), with exponents delta."""
+        ve = k["v"][e]
+        free = self.comfort_acc * (1 - np.power(k["vpos"][e] / k["tvnz"][e], delta))
+        gap = np.maximum(k["x"][f] - k["x"][e], 1e-2)  # fronts are never behind: not_zero
+        dv = (k["vx"][e] - k["vx"][f]) * k["c"][e] + (k["vy"][e] - k["vy"][f]) * k["s"][e]
+        d_star = self.d0 + ve * self.tau + ve * dv / self.sqrt_ab2
+        interaction = self.comfort_acc * np.power(d_star / gap, 2)
+        return np.where(e < 0, 0.0, free - np.where(f < 0, 0.0, interaction))
+
+    def decide(self) -> tuple[np.ndarray, np.ndarray]:
+        """IDMVehicle.act for every traffic row: updates target lanes and timers in place.
+
+        Returns the acceleration and steering commands of the traffic rows (rows 1..).
+        """
+        n = len(self.x)
+        if n == 1:
+            return np.zeros(0), np.zeros(0)
+        x, v, h, lane, tlane = self.x, self.v, self.h, self.lane, self.tlane
+        c, s = np.cos(h), np.sin(h)
+        tv = np.clip(self.tv, 0, self.speed_limit[lane])
+        k = {
+            "x": x,
+            "v": v,
+            "c": c,
+            "s": s,
+            "vx": v * c,
+            "vy": v * s,
+            "vpos": np.maximum(v, 0),
+            "tvnz": np.abs(_not_zero(tv)),
+        }
+        traffic = np.arange(1, n)
+        t_lane, t_tlane = lane[1:], tlane[1:]
+        changing = np.nonzero(t_lane != t_tlane)[0] + 1
+        firing = np.nonzero((t_lane == t_tlane) & (self.timer[1:] > self.change_delay))[0] + 1
+        nf, nc = len(firing), len(changing)
+        polite = self.politeness != 0
+
+        # One neighbour query for all: own lane, target lane (changing), both side lanes (firing).
+        qrow = np.concatenate([traffic, changing, firing, firing])
+        qlane = np.concatenate([t_lane, tlane[changing], lane[firing] - 1, lane[firing] + 1])
+        front, rear = self._neighbours(qrow, qlane, need_rear=nf > 0)
+        own_front = front[: n - 1]
+        tgt_front = front[n - 1 : n - 1 + nc]
+        side_front = front[n - 1 + nc :]
+        side_rear = rear[n - 1 + nc :] if nf else side_front
+
+        # One IDM evaluation for all the accelerations needed; the computing vehicle's DELTA.
+        side_self = np.concatenate([firing, firing])
+        e_parts = [traffic, changing, side_rear, side_rear, side_self]
+        f_parts = [own_front, tgt_front, side_front, side_self, side_front]
+        d_parts = [traffic, changing, side_self, side_self, side_self]
+        if polite and nf:
+            own_rear = rear[firing - 1]
+            e_parts += [own_rear, own_rear]
+            f_parts += [firing, own_front[firing - 1]]
+            d_parts += [firing, firing]
+        acc = self._idm(
+            np.concatenate(e_parts),
+            np.concatenate(f_parts),
+            self.delta[np.concatenate(d_parts)],
+            k,
+        )
+        a_own = acc[: n - 1]
+        a_tgt = acc[n - 1 : n - 1 + nc]
+        new_tlane = tlane.copy()
+        if nf:
+            m = 2 * nf
+            mobil = acc[n - 1 + nc :]
+            new_tlane, choice = self._mobil(firing, a_own, mobil, m)
+            self_pred_a = mobil[2 * m : 3 * m]
+        if nc:
+            new_tlane = self._abort(changing, new_tlane, k)
+
+        # Acceleration: own lane, and the min with the target lane while changing.
+        final = a_own
+        in_change = new_tlane[1:] != t_lane
+        if in_change.any():
+            target_a = np.full(n - 1, np.inf)
+            target_a[changing - 1] = a_tgt
+            if nf:
+                picked = choice >= 0
+                target_a[firing[picked] - 1] = self_pred_a[choice[picked]]
+            final = np.where(in_change, np.minimum(final, target_a), final)
+        self.tlane = new_tlane
+        return np.clip(final, -self.acc_max, self.acc_max), self._steering(new_tlane)
+
+    def _mobil(self, firing: np.ndarray, a_own: np.ndarray, acc: np.ndarray, m: int):
+        """change_lane_policy's MOBIL part for the rows whose timer fired.
+
+        acc holds, for the left then the right side of each firing row: the new follower's
+        acceleration now, the same behind the changer, the changer's own behind its new leader,
+        then (with politeness) the old follower's now and after. The right lane wins when both
+        qualify, as the stock loop assigns left first and then right.
+        """
+        nfa, nfpa, spa = acc[:m], acc[m : 2 * m], acc[2 * m : 3 * m]
+        lane = self.lane[firing]
+        sides = np.concatenate([lane - 1, lane + 1])
+        rows = np.concatenate([firing, firing])
+        side_safe = np.clip(sides, 0, self.n_lanes - 1)
+        s_local = self.x[rows] - self.x0
+        reachable = (
+            np.abs(self.y[rows] - self.lane_y[side_safe]) <= 2 * self.lane_width[side_safe]
+        ) & ((s_local >= 0) & (s_local < self.lane_length + AbstractLane.VEHICLE_LENGTH))
+        jerk = spa - a_own[rows - 1]
+        if self.politeness != 0:
+            nf = len(firing)
+            ofa, ofpa = acc[3 * m : 3 * m + nf], acc[3 * m + nf : 3 * m + 2 * nf]
+            ofpa, ofa = np.tile(ofpa, 2), np.tile(ofa, 2)
+            jerk = jerk + self.politeness * (nfpa - nfa + ofpa - ofa)
+        ok = (
+            (sides >= 0)
+            & (sides < self.n_lanes)
+            & reachable
+            & (np.abs(self.v[rows]) >= 1)
+            & ~(nfpa < -self.max_braking)
+            & ~(jerk < self.min_gain)
+        )
+        half = len(firing)
+        choice = np.where(
+            ok[half:], np.arange(half, 2 * half), np.where(ok[:half], np.arange(half), -1)
+        )
+        targets = self.tlane.copy()
+        targets[firing] = np.where(choice >= 0, sides[np.maximum(choice, 0)], lane)
+        self.timer[firing] = 0.0
+        return targets, choice
+
+    def _abort(self, changing: np.ndarray, post: np.ndarray, k: dict) -> np.ndarray:
+        """The abort rule, in list order: who changes into my target lane just ahead of me?
+
+        A vehicle earlier in the list has already acted this step (its new target counts), a
+        later one has not; an abort changes what later vehicles see, so a rare second pass
+        redoes the candidates one by one.
+        """
+        pre = self.tlane
+        n = len(self.x)
+        cols = np.arange(n)
+        mine = pre[changing]
+        d = self.x[None, :] - self.x[changing, None]
+        ve = self.v[changing, None]
+        dv = (k["vx"][changing, None] - k["vx"][None, :]) * k["c"][changing, None] + (
+            k["vy"][changing, None] - k["vy"][None, :]
+        ) * k["s"][changing, None]
+        d_star = self.d0 + ve * self.tau + ve * dv / self.sqrt_ab2
+        close = (0 < d) & (d < d_star) & (cols[None, :] != changing[:, None])
+        close &= self.lane[None, :] != mine[:, None]
+        effective = np.where(cols[None, :] < changing[:, None], post[None, :], pre[None, :])
+        abort = (close & (effective == mine[:, None])).any(axis=1)
+        if not abort.any():
+            return post
+        if len(changing) == 1:
+            post = post.copy()
+            post[changing] = self.lane[changing]
+            return post
+        post = post.copy()
+        for idx, row in enumerate(changing):
+            eff = np.where(cols < row, post, pre)
+            if (close[idx] & (eff == mine[idx])).any():
+                post[row] = self.lane[row]
+        return post
+
+    def _steering(self, tlane: np.ndarray) -> np.ndarray:
+        """ControlledVehicle.steering_control towards each traffic row's target lane."""
+        v, h = self.v[1:], self.h[1:]
+        lateral = self.y[1:] - self.lane_y[tlane[1:]]
+        v_nz = _not_zero(v)
+        heading_command = np.arcsin(np.clip(-self.kp_lateral * lateral / v_nz, -1, 1))
+        heading_ref = self.lane_heading + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+        rate = self.kp_heading * (((heading_ref - h) + np.pi) % (2 * np.pi) - np.pi)
+        slip = np.arcsin(np.clip(self.length[1:] / 2 / v_nz * rate, -1, 1))
+        steering = np.arctan(2 * np.tan(slip))
+        return np.clip(steering, -self.max_steering, self.max_steering)
+
+    # ------------------------------------------------------------------ dynamics
+    def _integrate(self, acceleration: np.ndarray, steering: np.ndarray, dt: float) -> None:
+        """IDMVehicle.step (timer) and Vehicle.step (bicycle model) for the traffic rows."""
+        if len(self.x) == 1:
+            return
+        v = self.v[1:]
+        acceleration = np.where(
+            v > Vehicle.MAX_SPEED,
+            np.minimum(acceleration, 1.0 * (Vehicle.MAX_SPEED - v)),
+            np.where(
+                v < Vehicle.MIN_SPEED,
+                np.maximum(acceleration, 1.0 * (Vehicle.MIN_SPEED - v)),
+                acceleration,
+            ),
+        )
+        beta = np.arctan(1 / 2 * np.tan(steering))
+        course = self.h[1:] + beta
+        self.x[1:] += v * np.cos(course) * dt
+        self.y[1:] += v * np.sin(course) * dt
+        if self.pending.any():
+            hit = np.nonzero(self.pending)[0]
+            self.x[hit] += self.ix[hit]
+            self.y[hit] += self.iy[hit]
+        self.h[1:] += v * np.sin(beta) / (self.length[1:] / 2) * dt
+        self.v[1:] += acceleration * dt
+        self.timer[1:] += dt
+        self.lane[1:] = self._closest_lane(self.y[1:])
+
+    def _pair_index(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        if n not in self._pairs:
+            self._pairs[n] = np.triu_indices(n, 1)
+        return self._pairs[n]
+
+    def _collide(self, dt: float) -> np.ndarray:
+        """Road.step's pairwise handle_collisions; returns the crashed traffic rows' mask.
+
+        Pairs come in list order (i < j); the circle pre-check uses the first vehicle's speed,
+        as highway-env's does. Traffic with a pending impact crashed while stepping.
+        """
+        n = len(self.x)
+        crashed = self.pending.copy()
+        self.pending[:] = False
+        if n < 2:
+            return crashed
+        i, j = self._pair_index(n)
+        x, y = self.x, self.y
+        dx = x[j] - x[i]
+        near = np.abs(dx) <= (self.diag[i] + self.diag[j]) / 2 + np.abs(self.v[i]) * dt
+        if not near.any():
+            return crashed
+        i, j = i[near], j[near]
+        ddx, ddy = x[j] - x[i], y[j] - y[i]
+        dist = np.sqrt(ddx * ddx + ddy * ddy)
+        near = ~(dist > (self.diag[i] + self.diag[j]) / 2 + self.v[i] * dt)
+        if not near.any():
+            return crashed
+        i, j = i[near], j[near]
+        intersecting, will, translation, margin = self._sat(i, j, dt)
+        # The ego's pairs near contact are decided by highway-env's own test, exactly.
+        todo = np.nonzero(intersecting | will | ((i == 0) & (margin < 1e-6)))[0]
+        ego = self.ego
+        for p in todo.tolist():
+            a, b = int(i[p]), int(j[p])
+            hit, will_hit, shift = bool(intersecting[p]), bool(will[p]), translation[p]
+            if a == 0:
+                hit, will_hit, shift = utils.are_polygons_intersecting(
+                    ego.polygon(), self._polygon(b), ego.velocity * dt, self._velocity(b) * dt
+                )
+            if will_hit:
+                if a == 0:
+                    ego.impact = shift / 2
+                else:
+                    self.pending[a] = True
+                    self.ix[a], self.iy[a] = shift / 2
+                self.pending[b] = True
+                self.ix[b], self.iy[b] = -shift / 2
+            if hit:
+                if a == 0:
+                    ego.crashed = True
+                else:
+                    crashed[a] = True
+                crashed[b] = True
+        crashed[0] = False
+        return crashed
+
+    def _polygon(self, row: int) -> np.ndarray:
+        """RoadObject.polygon of a row."""
+        length, width = self.length[row], self.width[row]
+        points = np.array(
+            [
+                [-length / 2, -width / 2],
+                [-length / 2, +width / 2],
+                [+length / 2, +width / 2],
+                [+length / 2, -width / 2],
+            ]
+        ).T
+        c, s = np.cos(self.h[row]), np.sin(self.h[row])
+        rotation = np.array([[c, -s], [s, c]])
+        points = (rotation @ points).T + np.tile(np.array([self.x[row], self.y[row]]), (4, 1))
+        return np.vstack([points, points[0:1]])
+
+    def _velocity(self, row: int) -> np.ndarray:
+        return self.v[row] * np.array([np.cos(self.h[row]), np.sin(self.h[row])])
+
+    def _sat(self, i: np.ndarray, j: np.ndarray, dt: float):
+        """utils.are_polygons_intersecting for many pairs at once (same axes, same order)."""
+        corners = []
+        for rows in (i, j):
+            c, s = np.cos(self.h[rows]), np.sin(self.h[rows])
+            hl, hw = self.length[rows] / 2, self.width[rows] / 2
+            px = np.stack([-hl, -hl, hl, hl, -hl], axis=1)
+            py = np.stack([-hw, hw, hw, -hw, -hw], axis=1)
+            cx = c[:, None] * px + (-s)[:, None] * py + self.x[rows, None]
+            cy = s[:, None] * px + c[:, None] * py + self.y[rows, None]
+            corners.append((cx, cy))
+        (ax, ay), (bx, by) = corners
+        # Edge normals of a then b: [-(p2y - p1y), p2x - p1x], normalised.
+        nx = np.concatenate([ay[:, :-1] - ay[:, 1:], by[:, :-1] - by[:, 1:]], axis=1)
+        ny = np.concatenate([ax[:, 1:] - ax[:, :-1], bx[:, 1:] - bx[:, :-1]], axis=1)
+        norm = np.sqrt(nx * nx + ny * ny)
+        nx, ny = nx / norm, ny / norm
+        proj_a = ax[:, None, :] * nx[:, :, None] + ay[:, None, :] * ny[:, :, None]
+        proj_b = bx[:, None, :] * nx[:, :, None] + by[:, None, :] * ny[:, :, None]
+        min_a, max_a = proj_a.min(axis=2), proj_a.max(axis=2)
+        min_b, max_b = proj_b.min(axis=2), proj_b.max(axis=2)
+        static = np.where(min_a < min_b, min_b - max_a, min_a - max_b)
+        intersecting = ~(static > 0).any(axis=1)
+        va, vb = self.v[i], self.v[j]
+        dispx = va * np.cos(self.h[i]) * dt - vb * np.cos(self.h[j]) * dt
+        dispy = va * np.sin(self.h[i]) * dt - vb * np.sin(self.h[j]) * dt
+        vp = nx * dispx[:, None] + ny * dispy[:, None]
+        min_a = np.where(vp < 0, min_a + vp, min_a)
+        max_a = np.where(vp < 0, max_a, max_a + vp)
+        moving = np.where(min_a < min_b, min_b - max_a, min_a - max_b)
+        margin = moving.max(axis=1)
+        will = ~(margin > 0)
+        best = np.abs(moving).argmin(axis=1)
+        rows = np.arange(len(i))
+        bnx, bny = nx[rows, best], ny[rows, best]
+        dcx = ((ax[:, 0] + ax[:, 1]) + ax[:, 2] + ax[:, 3]) / 4 - (
+            (bx[:, 0] + bx[:, 1]) + bx[:, 2] + bx[:, 3]
+        ) / 4
+        dcy = ((ay[:, 0] + ay[:, 1]) + ay[:, 2] + ay[:, 3]) / 4 - (
+            (by[:, 0] + by[:, 1]) + by[:, 2] + by[:, 3]
+        ) / 4
+        sign = np.where(dcx * bnx + dcy * bny > 0, 1.0, -1.0)
+        distance = np.abs(moving[rows, best])
+        translation = np.stack([distance * sign * bnx, distance * sign * bny], axis=1)
+        return intersecting, will, translation, margin
+
+    # ------------------------------------------------------------------ resolution
+    def _resolve(self, crashed: np.ndarray) -> StepEvents:
+        """HighwayEnvTraffic.step's resolution: count, report, recycle (same order, same RNG)."""
+        events = StepEvents()
+        ego = self.ego
+        crashed_rows = np.nonzero(crashed)[0]
+        hits: set[int] = set()
+        if ego.crashed:
+            ex, ey, ediag = self.x[0], self.y[0], self.diag[0]
+            for row in crashed_rows:
+                gap = math.hypot(self.x[row] - ex, self.y[row] - ey)
+                if gap <= (self.diag[row] + ediag) / 2 + 1.0:
+                    hits.add(int(row))
+            events.ego_collisions = max(len(hits), 1)
+            ego.crashed = False
+            ego.impact = None
+        events.traffic_collision_x = [
+            float(self.x[row]) for row in crashed_rows if int(row) not in hits
+        ]
+        ego_x = float(self.x[0])
+        for uid in self.uid[crashed_rows].tolist():
+            row = int(np.nonzero(self.uid == uid)[0][0])
+            self._recycle(row, ahead=bool(self.x[row] < ego_x))
+        self._recycle_out_of_window()
+        return events
+
+    def _recycle_out_of_window(self) -> None:
+        while self._missing and self._spawn(ahead=bool(self.rng.integers(2))):
+            self._missing -= 1
+        ego_x = float(self.x[0])
+        lo, hi = ego_x + self.params.window[0], ego_x + self.params.window[1]
+        traffic_x = self.x[1:]
+        out = np.nonzero((traffic_x < lo) | (traffic_x > hi))[0]
+        if not len(out):
+            return
+        for uid, x in zip(self.uid[out + 1].tolist(), traffic_x[out].tolist(), strict=True):
+            row = int(np.nonzero(self.uid == uid)[0][0])
+            self._recycle(row, ahead=x < lo)
+
+    def _recycle(self, row: int, ahead: bool) -> None:
+        """Move a vehicle to the other end of the window, or drop it if there is no room now."""
+        self._delete(row)
+        if not self._spawn(ahead):
+            self._missing += 1
+
+    def _spawn(self, ahead: bool) -> bool:
+        slot = self._respawn_slot(float(self.x[0]), ahead)
+        if slot is None:
+            return False
+        x, lane = slot
+        desired = float(self.rng.uniform(*self.params.speed_range))
+        self._append(self._traffic_rows([(x, lane, desired, desired, self._timer())]))
+        return True
+
+    # ------------------------------------------------------------------ views
+    def snapshot(self) -> TrafficSnapshot:
+        if self._snap is None:
+            y = self.y[1:].copy()
+            self._snap = TrafficSnapshot(
+                x=self.x[1:].copy(),
+                y=y,
+                speed=self.v[1:].copy(),
+                lane=lane_of(y, self.params.lane_width, self.params.lanes_count),
+                length=self.length[1:].copy(),
+            )
+        return self._snap
+
+    def leader(self, x: float, lane: int) -> tuple[float, float] | None:
+        snap = self.snapshot()
+        dx = snap.x - x
+        ahead = np.where((snap.lane == lane) & (dx > 0), dx, np.inf)
+        if not len(ahead):
+            return None
+        best = int(np.argmin(ahead))
+        if ahead[best] == np.inf:
+            return None
+        return float(dx[best]), float(snap.speed[best])
+
+    def sync_render(self) -> None:
+        """Put one highway-env IDMVehicle per row on the road, where the arrays have it."""
+        vehicles: list[Vehicle] = [self.ego]
+        alive = {}
+        for row in range(1, len(self.x)):
+            uid = int(self.uid[row])
+            vehicle = self._render.get(uid)
+            lane_index = (*self.segment, int(self.lane[row]))
+            if vehicle is None:
+                vehicle = IDMVehicle(
+                    self.road,
+                    [self.x[row], self.y[row]],
+                    heading=float(self.h[row]),
+                    speed=float(self.v[row]),
+                    target_lane_index=(*self.segment, int(self.tlane[row])),
+                    target_speed=float(self.tv[row]),
+                )
+            vehicle.position = np.array([self.x[row], self.y[row]])
+            vehicle.heading = float(self.h[row])
+            vehicle.speed = float(self.v[row])
+            vehicle.lane_index = lane_index
+            vehicle.lane = self.lanes[lane_index[2]]
+            vehicle.target_lane_index = (*self.segment, int(self.tlane[row]))
+            vehicle.timer = float(self.timer[row])
+            alive[uid] = vehicle
+            vehicles.append(vehicle)
+        self._render = alive
+        self.road.vehicles = vehicles
