@@ -99,36 +99,69 @@ def store(tmp_path_factory):
     client = MlflowClient(tracking_uri=uri)
     exp_id = client.create_experiment("lcbench", artifact_location=(root / "art").as_uri())
     # An older duplicate of dqn seed 0 with absurd values: the newer run must win.
-    _log_run(client, exp_id, _tags("dqn", "paper", "off", 0, "test", "paper_table"),
-             {"test/avg_speed_mph": [1.0] * N_TEST}, start_time=1)
+    _log_run(
+        client,
+        exp_id,
+        _tags("dqn", "paper", "off", 0, "test", "paper_table"),
+        {"test/avg_speed_mph": [1.0] * N_TEST},
+        start_time=1,
+    )
     for method, rules in (("dqn", "off"), ("rule_dqn", "on")):
         for s in SEEDS:
-            tr = _log_run(client, exp_id, _tags(method, "paper", rules, s, "train", "paper_table"),
-                          _train_metrics(method, s))
-            _log_run(client, exp_id, _tags(method, "paper", rules, s, "test", "paper_table", tr),
-                     _test_metrics(method, s))
+            tr = _log_run(
+                client,
+                exp_id,
+                _tags(method, "paper", rules, s, "train", "paper_table"),
+                _train_metrics(method, s),
+            )
+            _log_run(
+                client,
+                exp_id,
+                _tags(method, "paper", rules, s, "test", "paper_table", tr),
+                _test_metrics(method, s),
+            )
     for s in SEEDS:
-        _log_run(client, exp_id, _tags("rules_only", "paper", "on", s, "test", "paper_table"),
-                 _test_metrics("rules_only", s))
+        _log_run(
+            client,
+            exp_id,
+            _tags("rules_only", "paper", "on", s, "test", "paper_table"),
+            _test_metrics("rules_only", s),
+        )
     # Unfinished runs must not count.
     bad = {"test/avg_speed_mph": [99.0] * N_TEST, "test/lane_changes": [999.0] * N_TEST}
-    _log_run(client, exp_id, _tags("rule_dqn", "paper", "on", 7, "test", "paper_table"), bad,
-             status="RUNNING")
-    _log_run(client, exp_id, _tags("keep_lane", "paper", "off", 0, "test", "paper_table"), bad,
-             status="FAILED")
+    _log_run(
+        client,
+        exp_id,
+        _tags("rule_dqn", "paper", "on", 7, "test", "paper_table"),
+        bad,
+        status="RUNNING",
+    )
+    _log_run(
+        client,
+        exp_id,
+        _tags("keep_lane", "paper", "off", 0, "test", "paper_table"),
+        bad,
+        status="FAILED",
+    )
     # A step logged twice (resume): the later value counts.
-    rid = client.search_runs([exp_id], "tags.`lcbench.method` = 'rule_dqn' and "
-                             "tags.`lcbench.stage` = 'test' and tags.`lcbench.seed` = '0' and "
-                             "attributes.status = 'FINISHED'")[0].info.run_id
+    rid = client.search_runs(
+        [exp_id],
+        "tags.`lcbench.method` = 'rule_dqn' and "
+        "tags.`lcbench.stage` = 'test' and tags.`lcbench.seed` = '0' and "
+        "attributes.status = 'FINISHED'",
+    )[0].info.run_id
     client.log_batch(rid, metrics=[Metric("test/lane_changes", 500.0, 500, 0)])
     client.log_batch(rid, metrics=[Metric("test/lane_changes", 8.0, 5_000, 0)])
     # Reward ablation: two variants with data, chain collisions 0.5 (on) / 2.0 (off) per episode.
     for reward in ("paper", "chain_collision"):
         for method, rules, chain in (("rule_dqn", "on", 0.5), ("dqn", "off", 2.0)):
             for s in (0, 1):
-                _log_run(client, exp_id,
-                         _tags(method, reward, rules, s, "test", "reward_ablation"),
-                         _test_metrics(method, s, chain=chain))
+                _log_run(
+                    client,
+                    exp_id,
+                    _tags(method, reward, rules, s, "test", "reward_ablation"),
+                    _test_metrics(method, s, chain=chain),
+                )
     return uri
 
 
@@ -136,7 +169,9 @@ def store(tmp_path_factory):
 def report(store, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
     cfg = ReportConfig(
-        tracking_uri=store, out_dir=str(out), progress=False,
+        tracking_uri=store,
+        out_dir=str(out),
+        progress=False,
         bootstrap=BootstrapConfig(n_resamples=2000, seed=0),
         gif=GifConfig(enabled=True, seconds=3.0),
     )
@@ -149,10 +184,18 @@ def _rows(path):
 
 
 def test_every_file_is_written(report):
-    for rel in ("paper_table.md", "paper_table.csv", "paper_table.tex", "ablation_table.md",
-                "ablation_table.csv", "index.html", "figures/lane_changes_train_test.png",
-                "figures/training_curves.png", "figures/reward_ablation.png",
-                "figures/test_lap.gif"):
+    for rel in (
+        "paper_table.md",
+        "paper_table.csv",
+        "paper_table.tex",
+        "ablation_table.md",
+        "ablation_table.csv",
+        "index.html",
+        "figures/lane_changes_train_test.png",
+        "figures/training_curves.png",
+        "figures/reward_ablation.png",
+        "figures/test_lap.gif",
+    ):
         path = report.out_dir / rel
         assert path.exists() and path.stat().st_size > 0, rel
 
@@ -160,8 +203,16 @@ def test_every_file_is_written(report):
 def test_paper_table_numbers_match_the_store(report):
     rows = {r["method"]: r for r in _rows(report.out_dir / "paper_table.csv")}
     assert list(rows) == ["dqn", "rule_dqn", "rules_only", "keep_lane", "mobil"]
-    for col in ("avg_speed_mph", "avg_speed_mph_lo", "avg_speed_mph_hi", "paper_avg_speed_mph",
-                "lane_changes", "safety_rate", "collisions_per_100km", "n_seeds"):
+    for col in (
+        "avg_speed_mph",
+        "avg_speed_mph_lo",
+        "avg_speed_mph_hi",
+        "paper_avg_speed_mph",
+        "lane_changes",
+        "safety_rate",
+        "collisions_per_100km",
+        "n_seeds",
+    ):
         assert col in rows["dqn"]
     dqn, rule = rows["dqn"], rows["rule_dqn"]
     assert int(dqn["n_seeds"]) == 3 and int(rule["n_seeds"]) == 3
@@ -219,7 +270,7 @@ def test_html_is_self_contained(report):
     page = (report.out_dir / "index.html").read_text()
     assert page.count("data:image/png;base64,") == 3
     assert "data:image/gif;base64," in page
-    assert "<script" not in page and "<link" not in page and "src=\"http" not in page
+    assert "<script" not in page and "<link" not in page and 'src="http' not in page
     assert "Does rule-based DQN beat DQN?" in page
     # The fixture has no checkpoint, so the clip must say it is the fallback.
     assert "FALLBACK" in page and "FALLBACK" in report.gif_note
@@ -237,9 +288,13 @@ def test_report_run_logged_to_mlflow(report, store):
 
 
 def test_empty_store_reports_missing_data(tmp_path):
-    cfg = ReportConfig(tracking_uri=f"sqlite:///{tmp_path / 'empty.db'}",
-                       out_dir=str(tmp_path / "out"), progress=False, log_to_mlflow=False,
-                       gif=GifConfig(enabled=False))
+    cfg = ReportConfig(
+        tracking_uri=f"sqlite:///{tmp_path / 'empty.db'}",
+        out_dir=str(tmp_path / "out"),
+        progress=False,
+        log_to_mlflow=False,
+        gif=GifConfig(enabled=False),
+    )
     res = build_report(cfg)
     md = (res.out_dir / "paper_table.md").read_text()
     assert "not computed" in md and md.count("no runs") == 5 * 4
@@ -250,14 +305,25 @@ def test_empty_store_reports_missing_data(tmp_path):
 
 def _cli(*args, env_extra=None):
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy", **(env_extra or {})}
-    return subprocess.run([sys.executable, "-m", "pipelines.report", *args], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "pipelines.report", *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_cli_reads_tracking_uri_from_environment(store, tmp_path):
     out = tmp_path / "cli"
-    proc = _cli(f"out_dir={out}", "gif.enabled=false", "log_to_mlflow=false",
-                "bootstrap.n_resamples=500", env_extra={"MLFLOW_TRACKING_URI": store})
+    proc = _cli(
+        f"out_dir={out}",
+        "gif.enabled=false",
+        "log_to_mlflow=false",
+        "bootstrap.n_resamples=500",
+        env_extra={"MLFLOW_TRACKING_URI": store},
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Does rule-based DQN beat DQN? Yes" in proc.stdout
     assert (out / "index.html").exists()

@@ -198,7 +198,7 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
         f"Experiment '{cfg.ablation_experiment}': every reward variant with the rule filter "
         f"on and off. Cell: mean over seeds [{pct} bootstrap interval]."
     )
-    s.table(header, rows)
+    s.table(header, rows, text_cols=(0, 1, 2))
     if not (ablation_tbl["n_seeds"].fillna(0) > 0).any():
         s.text(f"No FINISHED '{cfg.ablation_experiment}' test runs in MLflow yet.", "warn")
     s.image(files["ablation_png"], "Reward ablation, filter on vs off")
@@ -207,7 +207,7 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
     cls = "warn" if "FALLBACK" in gif_note or gif_path is None else "note"
     s.text(gif_note, cls)
     if gif_path is not None:
-        s.image(gif_path, "Test lap rendered by highway-env (ego in green)")
+        s.image(gif_path, "Test lap rendered by highway-env; the view follows the ego")
     sections.append(s)
     s = Section("Files")
     s.text(

@@ -35,6 +35,10 @@ REPORT_TRAIN_MEAN, REPORT_TEST_MEAN = 64.1, 10.0
 plt.rcParams.update({"font.size": 11, "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 100})
 
 
+# Line styles as well as colours, so overlapping curves and greyscale prints stay readable.
+STYLES = {"dqn": "-", "rule_dqn": "--", "rules_only": "-.", "keep_lane": ":", "mobil": "-"}
+
+
 def _color(method: str) -> str:
     return COLORS.get(method, "#8c564b")
 
@@ -57,14 +61,24 @@ def seed_matrix(data: RunData, runs: pd.DataFrame, metric: str, first: int | Non
     return out
 
 
-def _band(ax, x, mat, color, label, marker=None):
+def _band(ax, x, mat, method, label, marker=None):
     with warnings.catch_warnings():
         # A seed with fewer episodes leaves all-NaN columns; those points are simply not drawn.
         warnings.simplefilter("ignore", RuntimeWarning)
         mean = np.nanmean(mat, axis=0)
         lo, hi = np.nanmin(mat, axis=0), np.nanmax(mat, axis=0)
     n = mat.shape[0]
-    ax.plot(x, mean, color=color, marker=marker, ms=4, lw=1.6, label=f"{label} (n={n} seeds)")
+    color = _color(method)
+    ax.plot(
+        x,
+        mean,
+        color=color,
+        ls=STYLES.get(method, "-"),
+        marker=marker,
+        ms=4,
+        lw=1.8,
+        label=f"{label} (n={n} seeds)",
+    )
     if n > 1:
         ax.fill_between(x, lo, hi, color=color, alpha=0.18, lw=0)
 
@@ -108,7 +122,7 @@ def lane_changes_train_test(
             if mat.size == 0:
                 continue
             x = np.arange(1, mat.shape[1] + 1)
-            _band(ax, x, mat, _color(method), METHOD_LABELS.get(method, method), marker="o")
+            _band(ax, x, mat, method, METHOD_LABELS.get(method, method), marker="o")
             drawn = True
     ax_tr.axhline(
         REPORT_TRAIN_MEAN,
@@ -124,8 +138,8 @@ def lane_changes_train_test(
     ax_te.set_title("Testing (greedy policy)")
     for ax in (ax_tr, ax_te):
         ax.set_xlabel("episode")
-        ax.legend(fontsize=8, loc="upper right")
-        ax.set_ylim(bottom=0)
+        ax.set_ylim(bottom=0, top=max(ax.get_ylim()[1], REPORT_TRAIN_MEAN) * 1.25)
+        ax.legend(fontsize=8, loc="upper right", ncol=2)
     ax_tr.set_ylabel("lane changes per episode")
     if not drawn:
         _no_data(ax_tr, f"no FINISHED '{experiment}' runs in MLflow")
@@ -159,7 +173,7 @@ def training_curves(
                 ax,
                 np.arange(1, mat.shape[1] + 1),
                 mat,
-                _color(method),
+                method,
                 METHOD_LABELS.get(method, method),
             )
             drawn = True
@@ -223,11 +237,22 @@ def reward_ablation(
                         color="#555555",
                     )
         ax.set_xticks(x, order, rotation=30, ha="right")
+        ax.set_xlabel("reward variant")
         ax.set_ylabel(m.label)
         ax.set_title(m.label)
         ax.legend(fontsize=8)
     for ax in axes[n:]:
         ax.axis("off")
+    if len(axes) > n:
+        axes[n].text(
+            0.05,
+            0.6,
+            "bar: mean over seeds\nerror bar: bootstrap interval over seeds\n"
+            "'no runs': no FINISHED test run\nfor that variant and filter setting",
+            transform=axes[n].transAxes,
+            fontsize=11,
+            va="center",
+        )
     if not any_data:
         fig.text(
             0.5,

@@ -17,9 +17,11 @@ body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; mar
 h1 { font-size: 1.7em; margin-bottom: 0.2em; }
 h2 { font-size: 1.3em; border-bottom: 1px solid #ddd; padding-bottom: 0.2em; margin-top: 1.8em; }
 table { border-collapse: collapse; font-size: 0.88em; margin: 0.8em 0; }
-th, td { border: 1px solid #ccc; padding: 4px 8px; text-align: right; white-space: nowrap; }
+th, td { border: 1px solid #ccc; padding: 4px 7px; text-align: right; }
+td { white-space: nowrap; }
+.scroll { overflow-x: auto; max-width: 100%; }
 th { background: #f3f3f3; }
-td:first-child, th:first-child { text-align: left; }
+td.text, th.text { text-align: left; }
 td.paper { background: #fff8e1; }
 td.missing { color: #999; font-style: italic; }
 .note { background: #f6f8fa; border-left: 4px solid #888; padding: 0.5em 0.9em; margin: 0.8em 0; }
@@ -42,22 +44,30 @@ class Section:
         self.parts.append(f"<p{c}>{html.escape(s, quote=False)}</p>")
         return self
 
-    def table(self, header: list[str], rows: list[list[str]], paper_cols=()) -> Section:
-        out = ["<table><thead><tr>"]
-        out += [f"<th>{html.escape(h)}</th>" for h in header]
+    def table(
+        self, header: list[str], rows: list[list[str]], paper_cols=(), text_cols=(0,)
+    ) -> Section:
+        """A table; `text_cols` are left-aligned, `paper_cols` shaded as the paper's values."""
+
+        def attr(i: int, c: str | None = None) -> str:
+            cls = []
+            if i in paper_cols:
+                cls.append("paper")
+            if i in text_cols:
+                cls.append("text")
+            if c in ("no runs", "n/a"):
+                cls.append("missing")
+            return f' class="{" ".join(cls)}"' if cls else ""
+
+        out = ['<div class="scroll"><table><thead><tr>']
+        out += [f"<th{attr(i)}>{html.escape(h, quote=False)}</th>" for i, h in enumerate(header)]
         out.append("</tr></thead><tbody>")
         for r in rows:
             out.append("<tr>")
             for i, c in enumerate(r):
-                cls = []
-                if i in paper_cols:
-                    cls.append("paper")
-                if c in ("no runs", "n/a"):
-                    cls.append("missing")
-                attr = f' class="{" ".join(cls)}"' if cls else ""
-                out.append(f"<td{attr}>{html.escape(str(c), quote=False)}</td>")
+                out.append(f"<td{attr(i, c)}>{html.escape(str(c), quote=False)}</td>")
             out.append("</tr>")
-        out.append("</tbody></table>")
+        out.append("</tbody></table></div>")
         self.parts.append("".join(out))
         return self
 

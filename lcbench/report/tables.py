@@ -226,7 +226,7 @@ def compare_rule_dqn(stats: pd.DataFrame, boot: BootstrapConfig) -> Comparison:
         d = m.digits
         parts.append(f"{m.label} {iv.estimate:+.{d}f} [{iv.low:+.{d}f}, {iv.high:+.{d}f}]")
     line = (
-        f"Does rule-based DQN beat DQN? {verdict.capitalize()} "
+        f"Does rule-based DQN beat DQN? {verdict[0].upper() + verdict[1:]} "
         f"(rule_dqn - dqn, mean and {pct}% bootstrap interval, {how}: " + "; ".join(parts) + ")."
     )
     if (paired and len(common) < 2) or (not paired and min(len(a), len(b)) < 2):
