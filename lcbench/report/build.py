@@ -16,6 +16,7 @@ from pathlib import Path
 import pandas as pd
 from mlflow.tracking import MlflowClient
 
+from lcbench import tracking
 from lcbench.report import figures, lap
 from lcbench.report.data import REPO_ROOT, RunData, load_runs
 from lcbench.report.html import Section, render_page
@@ -35,6 +36,7 @@ from lcbench.report.tables import (
     to_latex,
     to_markdown,
 )
+from lcbench.tracking import retry
 
 log = logging.getLogger(__name__)
 
@@ -221,27 +223,26 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
 
 def _log_report_run(cfg: ReportConfig, uri: str, out_dir: Path, files: dict[str, Path]) -> str:
     client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(cfg.report_mlflow_experiment)
-    exp_id = exp.experiment_id if exp else client.create_experiment(cfg.report_mlflow_experiment)
+    exp_id = tracking.ensure_experiment(client, cfg.report_mlflow_experiment, uri)
     tags = {
         "lcbench.stage": "report",
         "lcbench.experiment": cfg.paper_experiment,
         "lcbench.ablation_experiment": cfg.ablation_experiment,
     }
-    run = client.create_run(exp_id, tags=tags, run_name=f"report-{cfg.paper_experiment}")
+    run = retry(client.create_run, exp_id, tags=tags, run_name=f"report-{cfg.paper_experiment}")
     rid = run.info.run_id
     try:
         flat = {k: str(v)[:500] for k, v in asdict(cfg).items() if k not in ("bootstrap", "gif")}
         flat.update({f"bootstrap.{k}": str(v) for k, v in asdict(cfg.bootstrap).items()})
         for k, v in flat.items():
-            client.log_param(rid, k, v)
+            retry(client.log_param, rid, k, v)
         for path in files.values():
             if path is not None and Path(path).exists():
                 rel = Path(path).relative_to(out_dir).parent
-                client.log_artifact(rid, str(path), None if str(rel) == "." else str(rel))
-        client.set_terminated(rid, "FINISHED")
+                retry(client.log_artifact, rid, str(path), None if str(rel) == "." else str(rel))
+        retry(client.set_terminated, rid, "FINISHED")
     except BaseException:
-        client.set_terminated(rid, "FAILED")
+        retry(client.set_terminated, rid, "FAILED")
         raise
     return rid
 

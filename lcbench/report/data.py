@@ -8,7 +8,6 @@ still in progress or a crash, and its partial numbers must not enter the table.
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +15,8 @@ import pandas as pd
 from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 from tqdm.auto import tqdm
+
+from lcbench import tracking
 
 log = logging.getLogger(__name__)
 
@@ -63,12 +64,7 @@ RUN_KEY = ("experiment", "method", "reward", "rules", "seed", "stage")
 
 def resolve_tracking_uri(uri: str | None = None) -> str:
     """An explicit URI, else MLFLOW_TRACKING_URI, else the project's SQLite store (DESIGN.md)."""
-    if uri:
-        return str(uri)
-    env = os.environ.get("MLFLOW_TRACKING_URI")
-    if env:
-        return env
-    return f"sqlite:///{REPO_ROOT / 'mlflow.db'}"
+    return tracking.resolve_tracking_uri(uri)
 
 
 @dataclass
@@ -99,7 +95,8 @@ class RunData:
 def _search_all(client: MlflowClient, experiment_ids: list[str], filter_string: str) -> list:
     runs, token = [], None
     while True:
-        page = client.search_runs(
+        page = tracking.retry(
+            client.search_runs,
             experiment_ids,
             filter_string=filter_string,
             run_view_type=ViewType.ACTIVE_ONLY,
@@ -115,7 +112,9 @@ def _search_all(client: MlflowClient, experiment_ids: list[str], filter_string: 
 def _experiment_ids(client: MlflowClient, names: list[str] | None) -> list[str]:
     exps, token = [], None
     while True:
-        page = client.search_experiments(view_type=ViewType.ACTIVE_ONLY, page_token=token)
+        page = tracking.retry(
+            client.search_experiments, view_type=ViewType.ACTIVE_ONLY, page_token=token
+        )
         exps.extend(page)
         token = page.token
         if not token:
@@ -136,7 +135,7 @@ def _history(client: MlflowClient, run_id: str, stage: str) -> pd.DataFrame:
     """Per-episode metrics of one run, wide; a step logged twice keeps its latest value."""
     frames = []
     for name in EPISODE_METRICS.get(stage, ()):
-        hist = client.get_metric_history(run_id, f"{stage}/{name}")
+        hist = tracking.retry(client.get_metric_history, run_id, f"{stage}/{name}")
         if not hist:
             continue
         df = pd.DataFrame(

@@ -14,6 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from mlflow.tracking import MlflowClient
+
 log = logging.getLogger(__name__)
 
 Policy = Callable[[object], int]
@@ -30,78 +32,99 @@ def keep_lane_policy(obs) -> int:
     return 0
 
 
-def _policy_run(cfg, data):
-    """The lowest-seed FINISHED training run of the clip's method, preferring the paper sweep."""
+def _clip_runs(cfg, data) -> tuple[dict | None, dict | None]:
+    """(test run, train run) of the clip's method, lowest seed, preferring the paper sweep."""
     for experiment in (cfg.paper_experiment, None):
-        runs = data.select("train", experiment=experiment, method=cfg.gif.method)
-        if not runs.empty:
-            return runs.sort_values("seed").iloc[0].to_dict()
-    return None
+        tests = data.select("test", experiment=experiment, method=cfg.gif.method)
+        trains = data.select("train", experiment=experiment, method=cfg.gif.method)
+        if trains.empty:
+            continue
+        trains = trains.sort_values("seed")
+        linked = tests[tests["train_run_id"].isin(list(trains["run_id"]))].sort_values("seed")
+        if not linked.empty:
+            test = linked.iloc[0].to_dict()
+            train = trains[trains["run_id"] == test["train_run_id"]].iloc[0].to_dict()
+            return test, train
+        return None, trains.iloc[0].to_dict()
+    return None, None
 
 
-def run_env_config(tracking_uri: str, run_id: str | None, rules_on: bool) -> dict:
-    """The env config a run used (its `env.*` params the env knows), with its rule filter."""
+def _run_config(tracking_uri: str, run_id: str) -> dict:
+    """The resolved config the run logged as its `config.yaml` artifact."""
+    import tempfile
+
+    import yaml
+
+    from lcbench import tracking
+
+    client = MlflowClient(tracking_uri=tracking_uri)
+    with tempfile.TemporaryDirectory() as tmp:
+        local = tracking.retry(client.download_artifacts, run_id, "config.yaml", tmp)
+        return yaml.safe_load(Path(local).read_text())
+
+
+def _default_env_config(rules_on: bool) -> dict:
     from lcbench.env import LaneChangeEnv
 
-    defaults = LaneChangeEnv.default_config()
-    config: dict = {}
-    if run_id is not None:
-        import yaml
-        from mlflow.tracking import MlflowClient
-
-        params = MlflowClient(tracking_uri=tracking_uri).get_run(run_id).data.params
-        for key, value in params.items():
-            name = key.split(".", 1)[1] if key.startswith("env.") else None
-            if name in defaults and not isinstance(defaults[name], dict):
-                try:
-                    config[name] = yaml.safe_load(value)
-                except yaml.YAMLError:
-                    continue
-    rules = dict(defaults.get("rules", {}))
+    rules = dict(LaneChangeEnv.default_config().get("rules", {}))
     rules["enabled"] = bool(rules_on)
-    config["rules"] = rules
-    return config
+    return {"rules": rules}
 
 
 def render_clip(cfg, data, path: Path) -> LapClip:
-    """Record cfg.gif.seconds of a test lap of cfg.gif.method, or of the fallback policy."""
+    """Record cfg.gif.seconds of a test lap of cfg.gif.method, or of the fallback policy.
+
+    With a trained run, the clip replays the first test episode of its test run: the test
+    run's env config and episode seed, the train run's greedy Q-network.
+    """
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     from lcbench.env.video import record_episode
 
-    run = _policy_run(cfg, data)
-    policy, reason = None, ""
-    if run is None:
+    test, train = _clip_runs(cfg, data)
+    rules_on = cfg.gif.method != "dqn"
+    policy, reason, env_cfg, seed = None, "", None, cfg.gif.seed
+    if train is None:
         reason = f"no FINISHED '{cfg.gif.method}' training run in MLflow"
     else:
         try:
             from lcbench.agents import load_greedy_policy
 
-            policy = load_greedy_policy(run["run_id"], data.tracking_uri)
+            policy = load_greedy_policy(train["run_id"], data.tracking_uri)
+            from lcbench.agents.envs import episode_seed
+            from lcbench.config import env_kwargs
+
+            source = test if test is not None else train
+            run_cfg = _run_config(data.tracking_uri, source["run_id"])
+            env_cfg = env_kwargs(run_cfg["env"])
+            seed = episode_seed(int(run_cfg["seed"]), "test", 0)
         except Exception as exc:
-            reason = f"the policy of run {run['run_id']} could not be loaded ({exc})"
+            reason = f"the policy of run {train['run_id']} could not be loaded ({exc})"
             log.warning("falling back to keep-lane for the clip: %s", reason)
-    rules_on = cfg.gif.method != "dqn"
-    env_cfg = run_env_config(data.tracking_uri, None if run is None else run["run_id"], rules_on)
+            policy = None
+    if policy is None or env_cfg is None:
+        policy, env_cfg = None, _default_env_config(rules_on)
     log.info("recording %.0f s of a test lap to %s", cfg.gif.seconds, path)
     record_episode(
         policy or keep_lane_policy,
         path,
         config=env_cfg,
-        seed=cfg.gif.seed,
+        seed=seed,
         max_seconds=cfg.gif.seconds,
         fps=cfg.gif.fps,
     )
-    filt = "on" if rules_on else "off"
+    filt = "on" if env_cfg.get("rules", {}).get("enabled", rules_on) else "off"
     if policy is not None:
+        of_test = f"test run {test['run_id']}, " if test is not None else ""
         desc = (
-            f"Greedy policy of {cfg.gif.method} training run {run['run_id']} "
-            f"(seed {run['seed']}), rule filter {filt}: the first {cfg.gif.seconds:g} s of "
-            f"a test lap (episode seed {cfg.gif.seed}), played in simulated time."
+            f"Greedy policy of {cfg.gif.method} training run {train['run_id']} "
+            f"(seed {train['seed']}; {of_test}rule filter {filt}): the first "
+            f"{cfg.gif.seconds:g} s of its first test episode (episode seed {seed}), "
+            "played in simulated time."
         )
     else:
         desc = (
             f"FALLBACK: {reason}. This clip shows the keep-lane policy (always action 0) "
-            f"with the rule filter {filt}, not a learned policy: the first "
-            f"{cfg.gif.seconds:g} s of a lap (episode seed {cfg.gif.seed})."
+            f"with the rule filter {filt} and the default environment, not a learned policy: "
+            f"the first {cfg.gif.seconds:g} s of a lap (episode seed {seed})."
         )
     return LapClip(Path(path), desc)
