@@ -12,6 +12,7 @@ mlflow_experiments: null      # MLflow experiment names to read; null: all of th
 paper_experiment: paper_table # lcbench.experiment tag of the paper table's runs
 paper_reward: paper
 ablation_experiment: reward_ablation
+ablation_fill_from: [paper_table]  # same-config runs a sweep skipped (see build.ablation_stats)
 ablation_methods: [dqn, rule_dqn]
 train_episodes_in_figure: 10
 bootstrap:

@@ -152,8 +152,9 @@ def store(tmp_path_factory):
     )[0].info.run_id
     client.log_batch(rid, metrics=[Metric("test/lane_changes", 500.0, 500, 0)])
     client.log_batch(rid, metrics=[Metric("test/lane_changes", 8.0, 5_000, 0)])
-    # Reward ablation: two variants with data, chain collisions 0.5 (on) / 2.0 (off) per episode.
-    for reward in ("paper", "chain_collision"):
+    # Reward ablation: chain_collision with chain collisions 0.5 (on) / 2.0 (off) per episode.
+    # Its `paper` variant is absent, as when the sweep skips configs paper_table FINISHED.
+    for reward in ("chain_collision",):
         for method, rules, chain in (("rule_dqn", "on", 0.5), ("dqn", "off", 2.0)):
             for s in (0, 1):
                 _log_run(
@@ -262,8 +263,14 @@ def test_ablation_table(report):
     assert float(off["chain_collisions"]) == pytest.approx(2.0)
     assert float(off["safety_rate"]) == pytest.approx(0.25)
     assert int(by[("speed_only", "on")]["n_seeds"]) == 0
+    assert on["source"] == "reward_ablation"
+    # Filled from paper_table, restricted to the ablation's seeds 0 and 1.
+    paper_on = by[("paper", "on")]
+    assert paper_on["source"] == "paper_table" and paper_on["seeds"] == "0,1"
+    assert float(paper_on["safety_rate"]) == pytest.approx(0.85)
+    assert float(paper_on["chain_collisions"]) == 0.0
     md = (report.out_dir / "ablation_table.md").read_text()
-    assert md.count("no runs") >= 8 * 5 and "Chain collisions / episode" in md
+    assert md.count("no runs") == 8 * 5 and "Chain collisions / episode" in md
 
 
 def test_html_is_self_contained(report):

@@ -60,6 +60,7 @@ class ReportConfig:
     paper_experiment: str = "paper_table"
     paper_reward: str = "paper"
     ablation_experiment: str = "reward_ablation"
+    ablation_fill_from: list[str] = field(default_factory=lambda: ["paper_table"])
     ablation_methods: list[str] = field(default_factory=lambda: ["dqn", "rule_dqn"])
     rewards: list[str] = field(default_factory=lambda: list(REWARDS))
     methods: list[str] = field(default_factory=lambda: list(METHODS))
@@ -102,6 +103,34 @@ def _stats(data: RunData, **select) -> pd.DataFrame:
     return per_run_stats(data, data.select("test", **select))
 
 
+def ablation_stats(data: RunData, cfg: ReportConfig) -> pd.DataFrame:
+    """Test runs of the ablation sweep, completed from `ablation_fill_from` experiments.
+
+    A sweep skips a run whose config hash is already FINISHED (experiment_name is not hashed),
+    so the ablation's `paper` variant usually lives in the paper_table sweep under that tag.
+    Such runs fill only combinations the ablation lacks, and only its seeds when it has any.
+    """
+    own = data.select("test", experiment=cfg.ablation_experiment, method=cfg.ablation_methods)
+    fill_from = [e for e in cfg.ablation_fill_from if e != cfg.ablation_experiment]
+    fill = data.select("test", experiment=fill_from or None, method=cfg.ablation_methods)
+    if not fill_from or fill.empty:
+        return per_run_stats(data, own)
+    have = set(zip(own["reward"], own["rules"], own["method"], strict=True))
+    seeds = set(own["seed"].dropna())
+    keep = [
+        (r, f, m) not in have and (not seeds or s in seeds)
+        for r, f, m, s in zip(
+            fill["reward"], fill["rules"], fill["method"], fill["seed"], strict=True
+        )
+    ]
+    fill = (
+        fill[keep]
+        .sort_values("start_time")
+        .drop_duplicates(["reward", "rules", "method", "seed"], keep="last")
+    )
+    return per_run_stats(data, pd.concat([own, fill], ignore_index=True))
+
+
 def _paper_markdown(cfg: ReportConfig, table, comparison, stats) -> str:
     header, rows = paper_display(table)
     pct = f"{cfg.bootstrap.confidence:.0%}"
@@ -134,7 +163,9 @@ def _ablation_markdown(cfg: ReportConfig, table) -> str:
         f"Source: FINISHED test runs tagged `lcbench.experiment={cfg.ablation_experiment}`, "
         f"methods {', '.join(cfg.ablation_methods)}. Each cell: mean over seeds [{pct} bootstrap "
         "interval over seeds]; chain collisions are traffic collisions set off behind the ego "
-        "after its lane change, per test episode.",
+        "after its lane change, per test episode. Combinations the sweep skipped because the "
+        f"same config had FINISHED in {', '.join(cfg.ablation_fill_from) or 'another sweep'} "
+        "are taken from there (column Source), restricted to the ablation's seeds.",
         "",
         to_markdown(header, rows),
     ]
@@ -200,7 +231,7 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
         f"Experiment '{cfg.ablation_experiment}': every reward variant with the rule filter "
         f"on and off. Cell: mean over seeds [{pct} bootstrap interval]."
     )
-    s.table(header, rows, text_cols=(0, 1, 2))
+    s.table(header, rows, text_cols=(0, 1, 2, 3))
     if not (ablation_tbl["n_seeds"].fillna(0) > 0).any():
         s.text(f"No FINISHED '{cfg.ablation_experiment}' test runs in MLflow yet.", "warn")
     s.image(files["ablation_png"], "Reward ablation, filter on vs off")
@@ -274,7 +305,7 @@ def build_report(cfg: ReportConfig) -> ReportResult:
         )
     )
 
-    astats = _stats(data, experiment=cfg.ablation_experiment, method=cfg.ablation_methods)
+    astats = ablation_stats(data, cfg)
     atable = ablation_table(astats, boot, rewards=cfg.rewards)
     files["ablation_md"].write_text(_ablation_markdown(cfg, atable))
     atable.to_csv(files["ablation_csv"], index=False)

@@ -77,12 +77,12 @@ def per_run_stats(data: RunData, runs: pd.DataFrame) -> pd.DataFrame:
 
     Falls back to the run's summary metrics where the per-episode history is missing.
     """
-    cols = ["run_id", "method", "reward", "rules", "seed", "n_episodes"]
+    cols = ["run_id", "experiment", "method", "reward", "rules", "seed", "n_episodes"]
     cols += [m.key for m in ABLATION_METRICS]
     rows = []
     for run in runs.to_dict("records"):
         ep = data.episodes_of([run["run_id"]])
-        row = {k: run[k] for k in ("run_id", "method", "reward", "rules", "seed")}
+        row = {k: run[k] for k in ("run_id", "experiment", "method", "reward", "rules", "seed")}
         row["n_episodes"] = len(ep)
 
         def col(name, ep=ep):
@@ -166,9 +166,10 @@ def ablation_table(
                 continue
             seen.add((reward, rule, method))
             row = {"reward": reward, "rules": rule, "method": method or ""}
+            row["source"] = ",".join(sorted(set(msub["experiment"].dropna())))
             row.update(_summarize(msub, ABLATION_METRICS, boot))
             rows.append(row)
-    cols = ["reward", "rules", "method", "n_seeds", "seeds"]
+    cols = ["reward", "rules", "method", "source", "n_seeds", "seeds"]
     for m in ABLATION_METRICS:
         cols += [m.key, f"{m.key}_lo", f"{m.key}_hi"]
     return pd.DataFrame(rows).reindex(columns=cols)
@@ -283,13 +284,15 @@ def paper_display(table: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
 
 
 def ablation_display(table: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
-    header = ["Reward", "Rule filter", "Method", "Seeds", *[m.label for m in ABLATION_METRICS]]
+    header = ["Reward", "Rule filter", "Method", "Source", "Seeds"]
+    header += [m.label for m in ABLATION_METRICS]
     rows = []
     for row in table.to_dict("records"):
         out = [
             row["reward"],
             row["rules"],
             METHOD_LABELS.get(row["method"], row["method"]) or "—",
+            row.get("source") or "—",
             str(row["n_seeds"] or 0),
         ]
         out += [cell(row, m) for m in ABLATION_METRICS]
