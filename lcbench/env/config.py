@@ -21,7 +21,7 @@ DEFAULTS: dict = {
     "decision_min_interval_s": 1.0,
     "settle_offset_m": 0.3,
     "max_decision_period_s": 10.0,
-    "traffic_density": 20.0,
+    "traffic_density": 10.0,
     "traffic_window_m": [-150.0, 350.0],
     "traffic_speed_range": [13.0, 21.0],
     "traffic_core": "highway_env",
