@@ -1,0 +1,4 @@
+# Lighter traffic than the default (vehicles per km per lane).
+defaults:
+  - udacity
+traffic_density: 10.0

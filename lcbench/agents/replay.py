@@ -1,0 +1,85 @@
+"""Replay memories on TorchRL buffers: the code's two memories (8 + 8) or one uniform buffer.
+
+Checkpointing goes through `state_dict`/`load_state_dict` written here rather than TorchRL's
+buffer dumps: only the filled part of each storage is saved, as plain tensors that
+`torch.load(weights_only=True)` accepts, and the round trip is tested in tests/test_agent_replay.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+
+TRANSITION_KEYS = (
+    "grid",
+    "ego",
+    "action",
+    ("next", "grid"),
+    ("next", "ego"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+)
+
+
+def _buffer(size: int, batch: int) -> TensorDictReplayBuffer:
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(size), sampler=RandomSampler(), batch_size=batch
+    )
+
+
+class Memory:
+    """Lane-change and keep-lane transitions apart (`two=True`) or together.
+
+    A transition whose action asked for a lane change (1 or 2) goes to the lane-change memory.
+    Sampling draws half the batch from each memory, so rare lane changes are not drowned out.
+    """
+
+    def __init__(self, size: int, batch_size: int, two: bool = True) -> None:
+        self.two = two
+        self.batch_size = batch_size
+        per = batch_size // 2 if two else batch_size
+        self.buffers = {"lane_change": _buffer(size, per)}
+        if two:
+            self.buffers["keep_lane"] = _buffer(size, per)
+
+    def add(self, transition: TensorDictBase) -> None:
+        """Store one transition (batch size [1]) from the collector."""
+        td = transition.select(*TRANSITION_KEYS)
+        if self.two and int(td["action"].reshape(-1)[0]) == 0:
+            self.buffers["keep_lane"].extend(td)
+        else:
+            self.buffers["lane_change"].extend(td)
+
+    def ready(self) -> bool:
+        """True once every memory holds at least its share of a batch."""
+        return all(len(b) >= b._batch_size for b in self.buffers.values())
+
+    def sample(self) -> TensorDictBase:
+        parts = [b.sample() for b in self.buffers.values()]
+        return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
+
+    def __len__(self) -> int:
+        return sum(len(b) for b in self.buffers.values())
+
+    def state_dict(self) -> dict:
+        out = {}
+        for name, buf in self.buffers.items():
+            n = len(buf)
+            data = buf.storage[:n].select(*TRANSITION_KEYS) if n else None
+            flat = {} if data is None else {k: v.clone() for k, v in data.flatten_keys(".").items()}
+            writer = buf._writer
+            out[name] = {"data": flat, "cursor": writer._cursor, "write_count": writer._write_count}
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, buf in self.buffers.items():
+            s = state[name]
+            if s["data"]:
+                data = TensorDict(s["data"]).unflatten_keys(".")
+                data.batch_size = data["action"].shape[:1]
+                buf.extend(data)
+            buf._writer._cursor = s["cursor"]
+            buf._writer._write_count = s["write_count"]

@@ -1,0 +1,165 @@
+"""The train and test stages as MLflow runs: find, skip or resume, run, record.
+
+A stage is identified by its config hash and stage tag, so repeating a command finds the run
+it made: a finished one is skipped, an unfinished training run resumes from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+from lcbench import tracking
+from lcbench.agents.dqn import train_dqn
+from lcbench.agents.envs import episode_seed
+from lcbench.agents.evaluate import TEST_KEYS, run_episodes, summarize
+from lcbench.agents.policies import BASELINES, greedy_policy
+from lcbench.config import LEARNING_METHODS, env_kwargs
+
+TRAIN_KEYS = (
+    "avg_speed_mph",
+    "lane_changes",
+    "collisions",
+    "chain_collisions",
+    "return",
+    "epsilon",
+    "rule_vetoes",
+    "decisions",
+    "distance_m",
+    "updates",
+    "loss",
+)
+SENTINEL = "train/decisions"  # every episode logs it, in the same call as its other metrics
+VIDEO_METHODS = ("dqn", "rule_dqn", "keep_lane")  # policies that need only the observation
+
+
+@dataclass
+class StageResult:
+    run_id: str | None
+    status: str  # "finished", "skipped" (found finished), "not_applicable"
+    records: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+    timing: dict = field(default_factory=dict)
+
+
+def _identity(cfg: dict, stage: str) -> dict[str, str]:
+    return {"lcbench.config_hash": tracking.config_hash(cfg, stage), "lcbench.stage": stage}
+
+
+def find_finished_train_run(client: MlflowClient, experiment_id: str, cfg: dict):
+    run = tracking.find_run(client, experiment_id, _identity(cfg, "train"))
+    return run if run is not None and run.info.status == "FINISHED" else None
+
+
+def train_stage(
+    cfg: dict, client: MlflowClient, experiment_id: str, labels: dict, progress: bool = True
+) -> StageResult:
+    """Train a learning method, or skip (non-learning methods, or a finished run found)."""
+    if cfg["method"]["name"] not in LEARNING_METHODS:
+        return StageResult(None, "not_applicable")
+    existing = tracking.find_run(client, experiment_id, _identity(cfg, "train"))
+    if existing is not None and existing.info.status == "FINISHED":
+        if cfg["tracking"]["skip_finished"]:
+            return StageResult(existing.info.run_id, "skipped")
+        existing = None
+    checkpoint = None
+    if existing is not None:
+        run = tracking.resume_run(client, existing.info.run_id)
+        checkpoint = run.load_checkpoint()
+        if checkpoint is not None:  # episodes checkpointed but not yet logged before the kill
+            logged = run.logged_steps(SENTINEL)
+            missing = [r for r in checkpoint["records"] if r["episode"] not in logged]
+            run.log_episodes(missing, "train", TRAIN_KEYS)
+    else:
+        tags = tracking.run_tags(cfg, labels, "train")
+        run = tracking.start_run(client, experiment_id, tracking.run_name(labels, "train"), tags)
+        run.log_config(cfg)
+
+    def on_checkpoint(state: dict, new_records: list[dict]) -> None:
+        run.save_checkpoint(state, state["q_network"])
+        run.log_episodes(new_records, "train", TRAIN_KEYS)
+
+    try:
+        _, records, timing = train_dqn(cfg, on_checkpoint, resume=checkpoint, progress=progress)
+    except BaseException as exc:
+        run.finish("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
+        raise
+    timing["tracking_seconds"] = run.seconds
+    timing["share_tracking"] = run.seconds / timing["seconds"] if timing.get("seconds") else 0.0
+    run.finish()
+    return StageResult(run.run_id, "finished", records, timing=timing)
+
+
+def evaluation_policy_factory(cfg: dict, client: MlflowClient, train_run_id: str | None):
+    """`env -> policy` for the method; a learned one is loaded from its run's checkpoint."""
+    name = cfg["method"]["name"]
+    if name in LEARNING_METHODS:
+        if train_run_id is None:
+            raise tracking.TrackingError(
+                f"no finished train run for method={name} seed={cfg['seed']} with this config;"
+                " run pipelines.train first or set test.train_run_id"
+            )
+        q_network = tracking.load_q_network(client, train_run_id)
+        policy = greedy_policy(q_network)
+        return lambda env: policy
+    return BASELINES[name]
+
+
+def evaluate_stage(
+    cfg: dict,
+    client: MlflowClient,
+    experiment_id: str,
+    labels: dict,
+    train_run_id: str | None = None,
+    progress: bool = True,
+) -> StageResult:
+    """Greedy test episodes of a trained run, or of a non-learning method, as one run."""
+    identity = _identity(cfg, "test")
+    if train_run_id is not None:
+        identity["lcbench.train_run_id"] = train_run_id
+    existing = tracking.find_run(client, experiment_id, identity)
+    if existing is not None and existing.info.status == "FINISHED":
+        if cfg["tracking"]["skip_finished"]:
+            return StageResult(existing.info.run_id, "skipped")
+    elif existing is not None:  # an interrupted test run: test runs are short, start over
+        tracking.resume_run(client, existing.info.run_id).finish("KILLED")
+    # Load the policy first: a missing checkpoint fails before any run or simulation starts.
+    make_policy = evaluation_policy_factory(cfg, client, train_run_id)
+
+    extra = {"train_run_id": train_run_id} if train_run_id else {}
+    tags = tracking.run_tags(cfg, labels, "test", **extra)
+    run = tracking.start_run(client, experiment_id, tracking.run_name(labels, "test"), tags)
+    try:
+        run.log_config(cfg)
+        records = run_episodes(
+            cfg["env"], make_policy, cfg["seed"], cfg["test"]["episodes"], progress
+        )
+        run.log_episodes(records, "test", TEST_KEYS)
+        summary = summarize(records)
+        run.log_summary(summary)
+        if cfg["test"]["video"]:
+            _log_video(cfg, run, make_policy)
+    except BaseException as exc:
+        run.finish("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
+        raise
+    run.finish()
+    return StageResult(run.run_id, "finished", records, summary)
+
+
+def _log_video(cfg: dict, run: tracking.Run, make_policy) -> None:
+    """Half a minute of the first test episode, rendered by highway-env."""
+    if cfg["method"]["name"] not in VIDEO_METHODS:
+        return
+    from lcbench.env.video import record_episode
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = record_episode(
+            make_policy(None),
+            Path(tmp) / "test_episode.mp4",
+            config=env_kwargs(cfg["env"]),
+            seed=episode_seed(cfg["seed"], "test", 0),
+        )
+        run._call(run.client.log_artifact, run.run_id, str(path), "video")

@@ -1,0 +1,134 @@
+"""What the train and evaluate entry points share: config checks, the store, one-line errors.
+
+Every bad input (a config value, an unknown group option, an unreachable tracking store, a
+missing checkpoint) ends the command with one line on stderr and exit status 2 before any
+simulation starts; in a --multirun sweep the point fails with that line in its log and the
+other points still run.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import sys
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import HydraException
+from hydra.experimental.callback import Callback
+from hydra.types import RunMode
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+import pipelines.schema  # noqa: F401  (registers the structured config)
+from lcbench import tracking
+from lcbench.config import ConfigError, validate
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+log = logging.getLogger("lcbench")
+EXIT_BAD_INPUT = 2
+# conf/hydra/launcher/*.yaml are complete launcher configs that share their names with the
+# plugins' schemas (DESIGN.md fixes the names); Hydra still validates them against the schemas.
+warnings.filterwarnings("ignore", message="(?s).*is validated against ConfigStore schema")
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+
+class BadInput(Exception):
+    """A user error, reported as one line."""
+
+
+def one_line(exc: BaseException) -> str:
+    """An error as one line: its message lines joined, Hydra's search-path noise dropped."""
+    text = str(getattr(exc, "msg", None) or exc)
+    lines = []
+    for line in text.strip().splitlines():
+        line = line.strip()
+        if line.startswith(
+            (
+                "Config search path",
+                "Set the environment",
+                "full_key",
+                "object_type",
+                "reference_type",
+            )
+        ):
+            break
+        if line:
+            lines.append(line)
+    message = re.sub(r" To append to your config use \S+", "", " ".join(lines))
+    message = message or type(exc).__name__
+    key = getattr(exc, "full_key", None)
+    if isinstance(exc, OmegaConfBaseException) and key and key not in message:
+        message = f"{key}: {message}"
+    if exc.__cause__ is not None and not isinstance(exc, ConfigError):
+        message = f"{message}: {one_line(exc.__cause__)}"
+    return message[:400]
+
+
+def to_container(cfg: DictConfig) -> dict:
+    """The resolved config as plain dicts (what lcbench takes), validated."""
+    container = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    container.pop("hydra", None)
+    validate(container)
+    return container
+
+
+def precheck(argv: list[str], config_name: str) -> None:
+    """Compose and validate a single run's config before Hydra starts the job, so a typo or a
+    bad group option gives one line instead of Hydra's multi-line report."""
+    if any(a in ("-m", "--multirun") or a.startswith(("-", "hydra")) for a in argv):
+        return  # sweeps, --help, --cfg, hydra.* overrides: let Hydra handle them
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+            to_container(compose(config_name, overrides=argv))
+    except (HydraException, OmegaConfBaseException, ConfigError, ValueError) as exc:
+        fail(exc)
+    finally:
+        GlobalHydra.instance().clear()
+
+
+def fail(exc: BaseException) -> None:
+    prog = Path(sys.argv[0]).stem
+    prog = prog if prog.startswith("lcbench") else f"lcbench-{prog}"
+    print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+    sys.exit(EXIT_BAD_INPUT)
+
+
+def run_job(task: Callable[[dict, dict], object], cfg: DictConfig) -> object:
+    """Run one job; bad input is one line (and, in a sweep, an exception for Hydra to record)."""
+    try:
+        container = to_container(cfg)
+        choices = HydraConfig.get().runtime.choices if HydraConfig.initialized() else {}
+        return task(container, dict(choices))
+    except (ConfigError, tracking.TrackingError, BadInput, OmegaConfBaseException) as exc:
+        multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+        if multirun:
+            log.error("bad input: %s", one_line(exc))
+            raise BadInput(one_line(exc)) from None
+        fail(exc)
+
+
+def open_store(cfg: dict):
+    """(client, experiment id) for the configured store; TrackingError if it is unusable."""
+    uri = tracking.resolve_tracking_uri(cfg["tracking"]["uri"])
+    client = tracking.connect(uri)
+    return client, tracking.ensure_experiment(client, cfg["tracking"]["experiment"], uri), uri
+
+
+class PrepareTracking(Callback):
+    """Before a sweep's jobs start, create the store's schema and the experiment once, so
+    parallel jobs do not race to create them."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        uri = tracking.resolve_tracking_uri(config.tracking.uri)
+        try:
+            tracking.prepare_store(uri, config.tracking.experiment)
+        except tracking.TrackingError as exc:
+            fail(exc)

@@ -1,0 +1,56 @@
+"""`python -m pipelines.evaluate`: the test stage alone, on an existing train run.
+
+    python -m pipelines.evaluate method=rule_dqn seed=3 test.episodes=10
+
+The train run is the finished one with the same config (or `test.train_run_id=<id>`); a
+non-learning method needs none.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from lcbench.agents.stages import evaluate_stage, find_finished_train_run
+from lcbench.config import LEARNING_METHODS
+from lcbench.tracking import run_labels
+from pipelines._common import BadInput, open_store, precheck, run_job
+
+log = logging.getLogger("lcbench")
+
+
+def evaluate(cfg: dict, choices: dict) -> dict:
+    client, experiment_id, uri = open_store(cfg)
+    train_run_id = cfg["test"]["train_run_id"]
+    if train_run_id is None and cfg["method"]["name"] in LEARNING_METHODS:
+        run = find_finished_train_run(client, experiment_id, cfg)
+        if run is None:
+            raise BadInput(
+                f"no finished train run of method={cfg['method']['name']} seed={cfg['seed']}"
+                f" with this config in {uri}; run pipelines.train first or set test.train_run_id"
+            )
+        train_run_id = run.info.run_id
+    labels = run_labels(cfg, env_name=choices.get("env") or "custom")
+    test = evaluate_stage(
+        cfg, client, experiment_id, labels, train_run_id=train_run_id, progress=cfg["progress"]
+    )
+    log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
+    return {"tracking_uri": uri, "test": {"run_id": test.run_id, "summary": test.summary}}
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def _hydra_main(cfg: DictConfig) -> dict:
+    return run_job(evaluate, cfg)
+
+
+def main() -> None:
+    precheck(sys.argv[1:], "config")
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    main()
