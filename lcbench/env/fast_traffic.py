@@ -40,6 +40,11 @@ _LANE_KEY_SPAN = 1.0e6
 """Lane offset of the sort key lane * span + x; larger than any x on the road."""
 
 
+def _clip(a, low, high):
+    """np.clip without its wrapper's overhead (bounds are ordered, values finite)."""
+    return np.minimum(np.maximum(a, low), high)
+
+
 def _not_zero(a: np.ndarray, eps: float = 1e-2) -> np.ndarray:
     """`utils.not_zero`, elementwise."""
     return np.where(np.abs(a) > eps, a, np.where(a >= 0, eps, -eps))
@@ -224,6 +229,11 @@ class FastTraffic(TrafficCore):
         """Number of traffic vehicles."""
         return len(self.x) - 1
 
+    @property
+    def spawned(self) -> int:
+        """Vehicles created so far, the ego included (respawns add to it)."""
+        return self._next_uid - 1
+
     def step(self, dt: float) -> StepEvents:
         ego = self.ego
         ego.act()
@@ -280,7 +290,7 @@ class FastTraffic(TrafficCore):
             return np.zeros(0), np.zeros(0)
         x, v, h, lane, tlane = self.x, self.v, self.h, self.lane, self.tlane
         c, s = np.cos(h), np.sin(h)
-        tv = np.clip(self.tv, 0, self.speed_limit[lane])
+        tv = _clip(self.tv, 0, self.speed_limit[lane])
         k = {
             "x": x,
             "v": v,
@@ -345,7 +355,7 @@ class FastTraffic(TrafficCore):
                 target_a[firing[picked] - 1] = self_pred_a[choice[picked]]
             final = np.where(in_change, np.minimum(final, target_a), final)
         self.tlane = new_tlane
-        return np.clip(final, -self.acc_max, self.acc_max), self._steering(new_tlane)
+        return _clip(final, -self.acc_max, self.acc_max), self._steering(new_tlane)
 
     def _mobil(self, firing: np.ndarray, a_own: np.ndarray, acc: np.ndarray, m: int):
         """change_lane_policy's MOBIL part for the rows whose timer fired.
@@ -359,7 +369,7 @@ class FastTraffic(TrafficCore):
         lane = self.lane[firing]
         sides = np.concatenate([lane - 1, lane + 1])
         rows = np.concatenate([firing, firing])
-        side_safe = np.clip(sides, 0, self.n_lanes - 1)
+        side_safe = _clip(sides, 0, self.n_lanes - 1)
         s_local = self.x[rows] - self.x0
         reachable = (
             np.abs(self.y[rows] - self.lane_y[side_safe]) <= 2 * self.lane_width[side_safe]
@@ -426,12 +436,12 @@ class FastTraffic(TrafficCore):
         v, h = self.v[1:], self.h[1:]
         lateral = self.y[1:] - self.lane_y[tlane[1:]]
         v_nz = _not_zero(v)
-        heading_command = np.arcsin(np.clip(-self.kp_lateral * lateral / v_nz, -1, 1))
-        heading_ref = self.lane_heading + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_command = np.arcsin(_clip(-self.kp_lateral * lateral / v_nz, -1, 1))
+        heading_ref = self.lane_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
         rate = self.kp_heading * (((heading_ref - h) + np.pi) % (2 * np.pi) - np.pi)
-        slip = np.arcsin(np.clip(self.length[1:] / 2 / v_nz * rate, -1, 1))
+        slip = np.arcsin(_clip(self.length[1:] / 2 / v_nz * rate, -1, 1))
         steering = np.arctan(2 * np.tan(slip))
-        return np.clip(steering, -self.max_steering, self.max_steering)
+        return _clip(steering, -self.max_steering, self.max_steering)
 
     # ------------------------------------------------------------------ dynamics
     def _integrate(self, acceleration: np.ndarray, steering: np.ndarray, dt: float) -> None:
@@ -490,6 +500,9 @@ class FastTraffic(TrafficCore):
         if not near.any():
             return crashed
         i, j = i[near], j[near]
+        i, j = self._not_separated_laterally(i, j, dt)
+        if not len(i):
+            return crashed
         intersecting, will, translation, margin = self._sat(i, j, dt)
         # The ego's pairs near contact are decided by highway-env's own test, exactly.
         todo = np.nonzero(intersecting | will | ((i == 0) & (margin < 1e-6)))[0]
@@ -517,6 +530,29 @@ class FastTraffic(TrafficCore):
                 crashed[b] = True
         crashed[0] = False
         return crashed
+
+    def _not_separated_laterally(self, i: np.ndarray, j: np.ndarray, dt: float):
+        """Drop the pairs that the first vehicle's lateral axis separates with room to spare.
+
+        That axis is one of the separating-axis test's own, so such a pair is neither
+        intersecting nor will intersect there; a 1e-6 m margin covers rounding. This removes
+        cars side by side in adjacent lanes, nearly all the pairs the circle test lets through.
+        """
+        ha, hb = self.h[i], self.h[j]
+        ca, sa = np.cos(ha), np.sin(ha)
+        cb, sb = np.cos(hb), np.sin(hb)
+        sep = np.abs(ca * (self.y[j] - self.y[i]) - sa * (self.x[j] - self.x[i]))
+        # b's half extent on a's lateral axis: L/2 |sin(hb - ha)| + W/2 |cos(hb - ha)|.
+        sin_d, cos_d = sb * ca - cb * sa, cb * ca + sb * sa
+        ext = (
+            self.width[i] / 2
+            + self.length[j] / 2 * np.abs(sin_d)
+            + self.width[j] / 2 * np.abs(cos_d)
+        )
+        va, vb = self.v[i] * dt, self.v[j] * dt
+        vp = np.abs(ca * (va * sa - vb * sb) - sa * (va * ca - vb * cb))
+        keep = np.nonzero(sep - ext - vp <= 1e-6)[0]
+        return i[keep], j[keep]
 
     def _polygon(self, row: int) -> np.ndarray:
         """RoadObject.polygon of a row."""
@@ -585,22 +621,25 @@ class FastTraffic(TrafficCore):
 
     # ------------------------------------------------------------------ resolution
     def _resolve(self, crashed: np.ndarray) -> StepEvents:
-        """HighwayEnvTraffic.step's resolution: count, report, recycle (same order, same RNG)."""
+        """HighwayEnvTraffic.step's resolution: count, report, recycle (same order, same RNG).
+
+        Traffic-traffic collisions are reported once per touching pair, at its midpoint.
+        """
         events = StepEvents()
         ego = self.ego
         crashed_rows = np.nonzero(crashed)[0]
         hits: set[int] = set()
         if ego.crashed:
-            ex, ey, ediag = self.x[0], self.y[0], self.diag[0]
-            for row in crashed_rows:
-                gap = math.hypot(self.x[row] - ex, self.y[row] - ey)
-                if gap <= (self.diag[row] + ediag) / 2 + 1.0:
-                    hits.add(int(row))
+            hits = {int(row) for row in crashed_rows if self._touching(int(row), 0)}
             events.ego_collisions = max(len(hits), 1)
             ego.crashed = False
             ego.impact = None
+        others = [int(row) for row in crashed_rows if int(row) not in hits]
         events.traffic_collision_x = [
-            float(self.x[row]) for row in crashed_rows if int(row) not in hits
+            float(self.x[a] + self.x[b]) / 2
+            for k, a in enumerate(others)
+            for b in others[k + 1 :]
+            if self._touching(a, b)
         ]
         ego_x = float(self.x[0])
         for uid in self.uid[crashed_rows].tolist():
@@ -608,6 +647,10 @@ class FastTraffic(TrafficCore):
             self._recycle(row, ahead=bool(self.x[row] < ego_x))
         self._recycle_out_of_window()
         return events
+
+    def _touching(self, a: int, b: int) -> bool:
+        gap = math.sqrt((self.x[a] - self.x[b]) ** 2 + (self.y[a] - self.y[b]) ** 2)
+        return bool(gap <= (self.diag[a] + self.diag[b]) / 2 + 1.0)
 
     def _recycle_out_of_window(self) -> None:
         while self._missing and self._spawn(ahead=bool(self.rng.integers(2))):
