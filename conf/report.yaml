@@ -23,7 +23,7 @@ gif:
   enabled: true
   seconds: 30
   method: rule_dqn
-  fps: 10
+  fps: 15                    # frames per simulated second; 15 (= the simulation rate) plays in real time
 log_to_mlflow: true
 report_mlflow_experiment: lcbench
 

@@ -47,7 +47,7 @@ class GifConfig:
     seconds: float = 30.0
     method: str = "rule_dqn"
     seed: int = 12345
-    fps: int = 10
+    fps: int = 15
 
 
 @dataclass

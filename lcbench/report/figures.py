@@ -18,6 +18,7 @@ from pathlib import Path  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from lcbench.report.data import RunData  # noqa: E402
 from lcbench.report.tables import METHOD_LABELS, METHODS, REWARDS  # noqa: E402
@@ -141,6 +142,8 @@ def lane_changes_train_test(
         ax.set_ylim(bottom=0, top=max(ax.get_ylim()[1], REPORT_TRAIN_MEAN) * 1.25)
         ax.legend(fontsize=8, loc="upper right", ncol=2)
     ax_tr.set_ylabel("lane changes per episode")
+    for ax in (ax_tr, ax_te):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     if not drawn:
         _no_data(ax_tr, f"no FINISHED '{experiment}' runs in MLflow")
     fig.suptitle("Frequency of lane changes (line: mean over seeds, band: min-max over seeds)")
@@ -185,6 +188,7 @@ def training_curves(
             _no_data(ax, f"no '{metric}' in FINISHED '{experiment}' training runs")
     for ax in axes[1]:
         ax.set_xlabel("training episode")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle("Training curves (line: mean over seeds, band: min-max over seeds)")
     fig.tight_layout()
     return _save(fig, path)

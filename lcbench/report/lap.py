@@ -71,6 +71,20 @@ def _default_env_config(rules_on: bool) -> dict:
     return {"rules": rules}
 
 
+def _clip_seconds(path: Path, env_cfg: dict, fps: int) -> float:
+    """Simulated seconds the GIF covers (a short smoke lap may end before cfg.gif.seconds)."""
+    import imageio.v3 as iio
+
+    from lcbench.env import LaneChangeEnv
+
+    sim_hz = env_cfg.get(
+        "simulation_frequency", LaneChangeEnv.default_config()["simulation_frequency"]
+    )
+    every = max(1, round(sim_hz / fps))
+    n_frames = iio.improps(path, index=None).shape[0]
+    return n_frames * every / sim_hz
+
+
 def render_clip(cfg, data, path: Path) -> LapClip:
     """Record cfg.gif.seconds of a test lap of cfg.gif.method, or of the fallback policy.
 
@@ -112,19 +126,19 @@ def render_clip(cfg, data, path: Path) -> LapClip:
         max_seconds=cfg.gif.seconds,
         fps=cfg.gif.fps,
     )
+    shown_s = _clip_seconds(path, env_cfg, cfg.gif.fps)
     filt = "on" if env_cfg.get("rules", {}).get("enabled", rules_on) else "off"
     if policy is not None:
         of_test = f"test run {test['run_id']}, " if test is not None else ""
         desc = (
             f"Greedy policy of {cfg.gif.method} training run {train['run_id']} "
             f"(seed {train['seed']}; {of_test}rule filter {filt}): the first "
-            f"{cfg.gif.seconds:g} s of its first test episode (episode seed {seed}), "
-            "played in simulated time."
+            f"{shown_s:.0f} s of its first test episode (episode seed {seed})."
         )
     else:
         desc = (
             f"FALLBACK: {reason}. This clip shows the keep-lane policy (always action 0) "
             f"with the rule filter {filt} and the default environment, not a learned policy: "
-            f"the first {cfg.gif.seconds:g} s of a lap (episode seed {seed})."
+            f"the first {shown_s:.0f} s of a lap (episode seed {seed})."
         )
     return LapClip(Path(path), desc)
