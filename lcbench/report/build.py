@@ -33,6 +33,7 @@ from lcbench.report.tables import (
     paper_display,
     paper_table,
     per_run_stats,
+    per_seed_display,
     to_latex,
     to_markdown,
 )
@@ -191,7 +192,7 @@ def _gif(cfg: ReportConfig, data: RunData, path: Path) -> tuple[Path | None, str
     return clip.path, clip.description
 
 
-def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_note) -> str:
+def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_note, pstats) -> str:
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     n_train = int((data.runs["stage"] == "train").sum()) if len(data.runs) else 0
     n_test = int((data.runs["stage"] == "test").sum()) if len(data.runs) else 0
@@ -242,12 +243,16 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
     if gif_path is not None:
         s.image(gif_path, "Test lap rendered by highway-env; the view follows the ego")
     sections.append(s)
+    s = Section("Per-seed test results")
+    s.raw("<details><summary>One row per FINISHED test run behind the paper table</summary>")
+    header, rows = per_seed_display(pstats)
+    s.table(header, rows, text_cols=(0, 1))
+    s.raw("</details>")
+    sections.append(s)
     s = Section("Files")
-    s.text(
-        "Also written next to this page and logged to the MLflow report run: "
-        + ", ".join(FILES[k] for k in FILES if k != "html")
-        + "."
-    )
+    where = " and logged to the MLflow report run" if cfg.log_to_mlflow else ""
+    written = [FILES[k] for k, p in files.items() if k != "html" and p is not None]
+    s.text(f"Also written next to this page{where}: " + ", ".join(written) + ".")
     sections.append(s)
     return render_page("lcbench: lane-change DQN with rule-based constraints", meta, sections)
 
@@ -339,7 +344,7 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     if gif_path is None:
         files["gif"] = None
     files["html"].write_text(
-        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note)
+        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note, pstats)
     )
     rid = _log_report_run(cfg, data.tracking_uri, out, files) if cfg.log_to_mlflow else None
     log.info("report written to %s%s", out, f" and logged to run {rid}" if rid else "")

@@ -243,6 +243,7 @@ def reward_ablation(
         ax.set_xticks(x, order, rotation=30, ha="right")
         ax.set_xlabel("reward variant")
         ax.set_ylabel(m.label)
+        ax.set_ylim(bottom=0)
         ax.set_title(m.label)
         ax.legend(fontsize=8)
     for ax in axes[n:]:

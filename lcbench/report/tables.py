@@ -300,6 +300,20 @@ def ablation_display(table: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def per_seed_display(stats: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
+    """Per test run (= per seed): the numbers the table's bootstrap resamples, with run ids."""
+    header = ["Method", "Run", "Seed", "Episodes", *[m.label for m in METRICS]]
+    rows = []
+    order = {m: i for i, m in enumerate(METHODS)}
+    ranked = stats.assign(_o=stats["method"].map(lambda m: order.get(m, len(order))))
+    for row in ranked.sort_values(["_o", "seed"]).to_dict("records"):
+        out = [METHOD_LABELS.get(row["method"], row["method"]), row["run_id"], str(row["seed"])]
+        out.append(str(row["n_episodes"]))
+        out += [_fmt(row[m.key], m.digits) or "n/a" for m in METRICS]
+        rows.append(out)
+    return header, rows
+
+
 def to_markdown(header: list[str], rows: list[list[str]]) -> str:
     def esc(s: str) -> str:
         return str(s).replace("|", "\\|")
