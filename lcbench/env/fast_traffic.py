@@ -38,6 +38,7 @@ _FIELDS = ("x", "y", "h", "v", "tv", "delta", "timer", "ix", "iy", "length", "wi
 _INT_FIELDS = ("lane", "tlane", "uid")
 _LANE_KEY_SPAN = 1.0e6
 """Lane offset of the sort key lane * span + x; larger than any x on the road."""
+_PAD = np.array([-2, -2])
 
 
 def _clip(a, low, high):
@@ -74,7 +75,10 @@ class FastTraffic(TrafficCore):
         self._next_uid = 1
         self._snap: TrafficSnapshot | None = None
         self._render: dict[int, IDMVehicle] = {}
-        self._pairs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._pairs: dict[int, tuple] = {}
+        self._traffic_rows_cache = np.zeros(0, dtype=np.int64)
+        self._delta_cache: tuple | None = None
+        self._lists: tuple | None = None
         self._resize(0)
 
     # ------------------------------------------------------------------ road geometry
@@ -111,6 +115,7 @@ class FastTraffic(TrafficCore):
         for name in _INT_FIELDS:
             setattr(self, name, np.zeros(n, dtype=np.int64))
         self.pending = np.zeros(n, dtype=bool)
+        self._changed()
 
     def _append(self, rows: dict[str, list]) -> None:
         count = len(rows["x"])
@@ -122,12 +127,23 @@ class FastTraffic(TrafficCore):
             old = getattr(self, name)
             setattr(self, name, np.concatenate([old, np.asarray(values, dtype=old.dtype)]))
         self.pending = np.concatenate([self.pending, np.zeros(count, dtype=bool)])
-        self._snap = None
+        self._changed()
 
     def _delete(self, row: int) -> None:
         for name in _FIELDS + _INT_FIELDS + ("pending",):
             setattr(self, name, np.delete(getattr(self, name), row))
+        self._changed()
+
+    def _changed(self) -> None:
+        """Refresh what is derived from the rows after a spawn or a removal."""
         self._snap = None
+        self._lists = None
+        self._delta_cache = None
+        self._any_pending = bool(self.pending.any())
+        self._diag_list = self.diag.tolist()
+        self._length_list = self.length.tolist()
+        self._width_list = self.width.tolist()
+        self._max_diag = max(self._diag_list, default=0.0)
 
     def _traffic_rows(self, cars: list[tuple[float, int, float, float, float]]) -> dict:
         """Rows for new IDM vehicles (x, lane, speed, desired, timer) at their lane centre."""
@@ -243,42 +259,49 @@ class FastTraffic(TrafficCore):
         ego.step(dt)
         self._set_ego_row()
         self._snap = None
+        self._lists = None
         crashed = self._collide(dt)
         return self._resolve(crashed)
 
     # ------------------------------------------------------------------ decisions
-    def _neighbours(self, qrow: np.ndarray, qlane: np.ndarray, need_rear: bool = True):
+    def _neighbours(self, qrow: np.ndarray, qlane: np.ndarray):
         """Front and rear rows (-1 when none) of each query (row, lane), as neighbour_vehicles.
 
         A vehicle is on a lane when its centre is within half a lane width plus 1 m of the lane
-        centre, so one mid lane-change is seen in both lanes.
+        centre, so one mid lane-change is seen in both lanes. Entries sorted by (lane, x) and
+        one searchsorted answer every query; the padding at the end answers "none" both past
+        the last entry and before the first (index -1).
         """
         x = self.x
-        on = np.abs(self.y[:, None] - self.lane_y[None, :]) <= self.band_half[None, :]
-        rows, lanes = np.nonzero(on)
+        rows, lanes = np.nonzero(np.abs(self.y[:, None] - self.lane_y) <= self.band_half)
         keys = lanes * _LANE_KEY_SPAN + x[rows]
-        order = np.argsort(keys, kind="stable")
-        skeys = keys[order]
-        srows = np.append(rows[order], -2)
-        slanes = np.append(lanes[order], -2)
-        pos = np.searchsorted(skeys, qlane * _LANE_KEY_SPAN + x[qrow], side="left")
+        order = keys.argsort(kind="stable")
+        srows = np.concatenate((rows[order], _PAD))
+        slanes = np.concatenate((lanes[order], _PAD))
+        pos = keys[order].searchsorted(qlane * _LANE_KEY_SPAN + x[qrow])
         fpos = pos + (srows[pos] == qrow)
         front = np.where(slanes[fpos] == qlane, srows[fpos], -1)
-        if not need_rear:
-            return front, None
         rpos = pos - 1
-        rear = np.where((rpos >= 0) & (slanes[rpos] == qlane), srows[rpos], -1)
+        rear = np.where(slanes[rpos] == qlane, srows[rpos], -1)
         return front, rear
 
-    def _idm(self, e: np.ndarray, f: np.ndarray, delta: np.ndarray, k: dict) -> np.ndarray:
-        """IDMVehicle.acceleration of rows e behind rows f (-1: none), with exponents delta."""
+    def _idm(self, e: np.ndarray, f: np.ndarray, delta, k: dict) -> np.ndarray:
+        """IDMVehicle.acceleration of rows e behind rows f (-1: none).
+
+        delta is the exponent of the vehicle doing the computing, one per evaluation, or None
+        when every vehicle has the same (then the free-road term comes precomputed per row).
+        """
         ve = k["v"][e]
-        free = self.comfort_acc * (1 - np.power(k["vpos"][e] / k["tvnz"][e], delta))
+        if delta is None:
+            free = k["free"][e]
+        else:
+            free = self.comfort_acc * (1 - np.power(k["ratio"][e], delta))
         gap = np.maximum(k["x"][f] - k["x"][e], 1e-2)  # fronts are never behind: not_zero
         dv = (k["vx"][e] - k["vx"][f]) * k["c"][e] + (k["vy"][e] - k["vy"][f]) * k["s"][e]
-        d_star = self.d0 + ve * self.tau + ve * dv / self.sqrt_ab2
-        interaction = self.comfort_acc * np.power(d_star / gap, 2)
-        return np.where(e < 0, 0.0, free - np.where(f < 0, 0.0, interaction))
+        ratio = (self.d0 + ve * self.tau + ve * dv / self.sqrt_ab2) / gap
+        acc = free - np.where(f < 0, 0.0, self.comfort_acc * (ratio * ratio))
+        acc[e < 0] = 0.0
+        return acc
 
     def decide(self) -> tuple[np.ndarray, np.ndarray]:
         """IDMVehicle.act for every traffic row: updates target lanes and timers in place.
@@ -290,52 +313,51 @@ class FastTraffic(TrafficCore):
             return np.zeros(0), np.zeros(0)
         x, v, h, lane, tlane = self.x, self.v, self.h, self.lane, self.tlane
         c, s = np.cos(h), np.sin(h)
-        tv = _clip(self.tv, 0, self.speed_limit[lane])
-        k = {
-            "x": x,
-            "v": v,
-            "c": c,
-            "s": s,
-            "vx": v * c,
-            "vy": v * s,
-            "vpos": np.maximum(v, 0),
-            "tvnz": np.abs(_not_zero(tv)),
-        }
-        traffic = np.arange(1, n)
+        tv = np.minimum(np.maximum(self.tv, 0.0), self.speed_limit[lane])
+        # abs(not_zero(tv)) is max(tv, 0.01) for tv >= 0.
+        ratio = np.maximum(v, 0.0) / np.maximum(tv, 1e-2)
+        k = {"x": x, "v": v, "c": c, "s": s, "vx": v * c, "vy": v * s, "ratio": ratio}
+        uniform = self._uniform_delta()
+        if uniform is not None:
+            k["free"] = self.comfort_acc * (1 - np.power(ratio, uniform))
+        traffic = self._traffic_index(n)
         t_lane, t_tlane = lane[1:], tlane[1:]
-        changing = np.nonzero(t_lane != t_tlane)[0] + 1
-        firing = np.nonzero((t_lane == t_tlane) & (self.timer[1:] > self.change_delay))[0] + 1
+        moving = t_lane != t_tlane
+        changing = np.flatnonzero(moving) + 1
+        firing = np.flatnonzero(~moving & (self.timer[1:] > self.change_delay)) + 1
         nf, nc = len(firing), len(changing)
-        polite = self.politeness != 0
+        polite = self.politeness != 0 and nf > 0
 
         # One neighbour query for all: own lane, target lane (changing), both side lanes (firing).
-        qrow = np.concatenate([traffic, changing, firing, firing])
-        qlane = np.concatenate([t_lane, tlane[changing], lane[firing] - 1, lane[firing] + 1])
-        front, rear = self._neighbours(qrow, qlane, need_rear=nf > 0)
+        if nf or nc:
+            side = lane[firing]
+            qrow = np.concatenate((traffic, changing, firing, firing))
+            qlane = np.concatenate((t_lane, tlane[changing], side - 1, side + 1))
+        else:
+            qrow, qlane = traffic, t_lane
+        front, rear = self._neighbours(qrow, qlane)
         own_front = front[: n - 1]
-        tgt_front = front[n - 1 : n - 1 + nc]
-        side_front = front[n - 1 + nc :]
-        side_rear = rear[n - 1 + nc :] if nf else side_front
 
         # One IDM evaluation for all the accelerations needed; the computing vehicle's DELTA.
-        side_self = np.concatenate([firing, firing])
-        e_parts = [traffic, changing, side_rear, side_rear, side_self]
-        f_parts = [own_front, tgt_front, side_front, side_self, side_front]
-        d_parts = [traffic, changing, side_self, side_self, side_self]
-        if polite and nf:
-            own_rear = rear[firing - 1]
-            e_parts += [own_rear, own_rear]
-            f_parts += [firing, own_front[firing - 1]]
-            d_parts += [firing, firing]
-        acc = self._idm(
-            np.concatenate(e_parts),
-            np.concatenate(f_parts),
-            self.delta[np.concatenate(d_parts)],
-            k,
-        )
+        if nf or nc:
+            side_front, side_rear = front[n - 1 + nc :], rear[n - 1 + nc :]
+            side_self = np.concatenate((firing, firing))
+            e_parts = [traffic, changing, side_rear, side_rear, side_self]
+            f_parts = [own_front, front[n - 1 : n - 1 + nc], side_front, side_self, side_front]
+            d_parts = [traffic, changing, side_self, side_self, side_self]
+            if polite:
+                own_rear = rear[firing - 1]
+                e_parts += [own_rear, own_rear]
+                f_parts += [firing, own_front[firing - 1]]
+                d_parts += [firing, firing]
+            e, f = np.concatenate(e_parts), np.concatenate(f_parts)
+            delta = None if uniform is not None else self.delta[np.concatenate(d_parts)]
+        else:
+            e, f = traffic, own_front
+            delta = None if uniform is not None else self.delta[traffic]
+        acc = self._idm(e, f, delta, k)
         a_own = acc[: n - 1]
-        a_tgt = acc[n - 1 : n - 1 + nc]
-        new_tlane = tlane.copy()
+        new_tlane = tlane
         if nf:
             m = 2 * nf
             mobil = acc[n - 1 + nc :]
@@ -346,16 +368,29 @@ class FastTraffic(TrafficCore):
 
         # Acceleration: own lane, and the min with the target lane while changing.
         final = a_own
-        in_change = new_tlane[1:] != t_lane
-        if in_change.any():
+        if nf or nc:
+            in_change = new_tlane[1:] != t_lane
             target_a = np.full(n - 1, np.inf)
-            target_a[changing - 1] = a_tgt
+            target_a[changing - 1] = acc[n - 1 : n - 1 + nc]
             if nf:
                 picked = choice >= 0
                 target_a[firing[picked] - 1] = self_pred_a[choice[picked]]
             final = np.where(in_change, np.minimum(final, target_a), final)
         self.tlane = new_tlane
-        return _clip(final, -self.acc_max, self.acc_max), self._steering(new_tlane)
+        final = np.minimum(np.maximum(final, -self.acc_max), self.acc_max)
+        return final, self._steering(new_tlane)
+
+    def _uniform_delta(self) -> float | None:
+        """The IDM exponent when all traffic shares it (the usual case), else None."""
+        if self._delta_cache is None:
+            d = self.delta[1:]
+            self._delta_cache = (float(d[0]) if len(d) and (d == d[0]).all() else None,)
+        return self._delta_cache[0]
+
+    def _traffic_index(self, n: int) -> np.ndarray:
+        if len(self._traffic_rows_cache) != n - 1:
+            self._traffic_rows_cache = np.arange(1, n)
+        return self._traffic_rows_cache
 
     def _mobil(self, firing: np.ndarray, a_own: np.ndarray, acc: np.ndarray, m: int):
         """change_lane_policy's MOBIL part for the rows whose timer fired.
@@ -449,110 +484,121 @@ class FastTraffic(TrafficCore):
         if len(self.x) == 1:
             return
         v = self.v[1:]
-        acceleration = np.where(
-            v > Vehicle.MAX_SPEED,
-            np.minimum(acceleration, 1.0 * (Vehicle.MAX_SPEED - v)),
-            np.where(
-                v < Vehicle.MIN_SPEED,
-                np.maximum(acceleration, 1.0 * (Vehicle.MIN_SPEED - v)),
-                acceleration,
-            ),
-        )
+        if v.max() > Vehicle.MAX_SPEED or v.min() < Vehicle.MIN_SPEED:  # clip_actions
+            acceleration = np.where(
+                v > Vehicle.MAX_SPEED,
+                np.minimum(acceleration, 1.0 * (Vehicle.MAX_SPEED - v)),
+                np.where(
+                    v < Vehicle.MIN_SPEED,
+                    np.maximum(acceleration, 1.0 * (Vehicle.MIN_SPEED - v)),
+                    acceleration,
+                ),
+            )
         beta = np.arctan(1 / 2 * np.tan(steering))
         course = self.h[1:] + beta
         self.x[1:] += v * np.cos(course) * dt
         self.y[1:] += v * np.sin(course) * dt
-        if self.pending.any():
-            hit = np.nonzero(self.pending)[0]
+        if self._any_pending:
+            hit = np.flatnonzero(self.pending)
             self.x[hit] += self.ix[hit]
             self.y[hit] += self.iy[hit]
         self.h[1:] += v * np.sin(beta) / (self.length[1:] / 2) * dt
         self.v[1:] += acceleration * dt
         self.timer[1:] += dt
-        self.lane[1:] = self._closest_lane(self.y[1:])
+        self.lane[1:] = np.abs(self.y[1:, None] - self.lane_y).argmin(axis=1)
 
-    def _pair_index(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _row_lists(self) -> tuple[list, ...]:
+        """x, y, heading, speed and centre lane of every row as Python lists (scalar work)."""
+        if self._lists is None:
+            # lane_of, without np.clip's overhead.
+            band = np.floor(self.y / self.params.lane_width + 0.5)
+            lanes = np.minimum(np.maximum(band, 0), self.params.lanes_count - 1).astype(int)
+            self._lists = (
+                self.x.tolist(),
+                self.y.tolist(),
+                self.h.tolist(),
+                self.v.tolist(),
+                lanes.tolist(),
+            )
+        return self._lists
+
+    def _pair_index(self, n: int) -> tuple:
         if n not in self._pairs:
-            self._pairs[n] = np.triu_indices(n, 1)
+            i, j = np.triu_indices(n, 1)
+            self._pairs[n] = (i, j, i.tolist(), j.tolist())
         return self._pairs[n]
 
-    def _collide(self, dt: float) -> np.ndarray:
-        """Road.step's pairwise handle_collisions; returns the crashed traffic rows' mask.
+    def _collide(self, dt: float) -> list[int]:
+        """Road.step's pairwise handle_collisions; returns the crashed traffic rows.
 
-        Pairs come in list order (i < j); the circle pre-check uses the first vehicle's speed,
-        as highway-env's does. Traffic with a pending impact crashed while stepping.
+        Pairs come in list order (i < j). A vectorised |dx| bound leaves a few pairs; each then
+        gets highway-env's circle pre-check (with the first vehicle's speed, as highway-env's),
+        and a cheap exact exclusion: the first vehicle's lateral axis is one of the separating-
+        axis test's own, so a pair it separates with room to spare neither intersects nor will.
+        That removes cars side by side in adjacent lanes, nearly all that is left; the rest
+        (a pair near contact, about one step in a hundred) goes to highway-env's own
+        `are_polygons_intersecting`, so its verdict and impact are exactly highway-env's.
+        Traffic with a pending impact crashed while stepping.
         """
+        crashed = np.flatnonzero(self.pending).tolist() if self._any_pending else []
+        if self._any_pending:
+            self.pending[:] = False
+            self._any_pending = False
         n = len(self.x)
-        crashed = self.pending.copy()
-        self.pending[:] = False
         if n < 2:
             return crashed
-        i, j = self._pair_index(n)
-        x, y = self.x, self.y
-        dx = x[j] - x[i]
-        near = np.abs(dx) <= (self.diag[i] + self.diag[j]) / 2 + np.abs(self.v[i]) * dt
-        if not near.any():
+        i, j, il, jl = self._pair_index(n)
+        x = self.x
+        reach = self._max_diag + float(np.abs(self.v).max()) * dt
+        near = np.flatnonzero(np.abs(x[j] - x[i]) <= reach).tolist()
+        if not near:
             return crashed
-        i, j = i[near], j[near]
-        ddx, ddy = x[j] - x[i], y[j] - y[i]
-        dist = np.sqrt(ddx * ddx + ddy * ddy)
-        near = ~(dist > (self.diag[i] + self.diag[j]) / 2 + self.v[i] * dt)
-        if not near.any():
-            return crashed
-        i, j = i[near], j[near]
-        i, j = self._not_separated_laterally(i, j, dt)
-        if not len(i):
-            return crashed
-        intersecting, will, translation, margin = self._sat(i, j, dt)
-        # The ego's pairs near contact are decided by highway-env's own test, exactly.
-        todo = np.nonzero(intersecting | will | ((i == 0) & (margin < 1e-6)))[0]
+        xs, ys, hs, vs, _ = self._row_lists()
+        diag, length, width = self._diag_list, self._length_list, self._width_list
         ego = self.ego
-        for p in todo.tolist():
-            a, b = int(i[p]), int(j[p])
-            hit, will_hit, shift = bool(intersecting[p]), bool(will[p]), translation[p]
-            if a == 0:
-                hit, will_hit, shift = utils.are_polygons_intersecting(
-                    ego.polygon(), self._polygon(b), ego.velocity * dt, self._velocity(b) * dt
-                )
+        for p in near:
+            a, b = il[p], jl[p]
+            dx, dy = xs[b] - xs[a], ys[b] - ys[a]
+            if math.sqrt(dx * dx + dy * dy) > (diag[a] + diag[b]) / 2 + vs[a] * dt:
+                continue
+            ca, sa, cb, sb = math.cos(hs[a]), math.sin(hs[a]), math.cos(hs[b]), math.sin(hs[b])
+            va, vb = vs[a] * dt, vs[b] * dt
+            sep = abs(ca * dy - sa * dx)
+            ext = (
+                width[a] / 2
+                + length[b] / 2 * abs(sb * ca - cb * sa)
+                + width[b] / 2 * abs(cb * ca + sb * sa)
+            )
+            closing = abs(ca * (va * sa - vb * sb) - sa * (va * ca - vb * cb))
+            if sep - ext - closing > 1e-6:
+                continue
+            first = ego if a == 0 else None
+            hit, will_hit, shift = utils.are_polygons_intersecting(
+                first.polygon() if first else self._polygon(a),
+                self._polygon(b),
+                (first.velocity if first else self._velocity(a)) * dt,
+                self._velocity(b) * dt,
+            )
             if will_hit:
                 if a == 0:
                     ego.impact = shift / 2
                 else:
-                    self.pending[a] = True
-                    self.ix[a], self.iy[a] = shift / 2
-                self.pending[b] = True
-                self.ix[b], self.iy[b] = -shift / 2
+                    self._set_impact(a, shift / 2)
+                self._set_impact(b, -shift / 2)
             if hit:
                 if a == 0:
                     ego.crashed = True
-                else:
-                    crashed[a] = True
-                crashed[b] = True
-        crashed[0] = False
-        return crashed
+                elif a not in crashed:
+                    crashed.append(a)
+                if b not in crashed:
+                    crashed.append(b)
+        return sorted(crashed)
 
-    def _not_separated_laterally(self, i: np.ndarray, j: np.ndarray, dt: float):
-        """Drop the pairs that the first vehicle's lateral axis separates with room to spare.
-
-        That axis is one of the separating-axis test's own, so such a pair is neither
-        intersecting nor will intersect there; a 1e-6 m margin covers rounding. This removes
-        cars side by side in adjacent lanes, nearly all the pairs the circle test lets through.
-        """
-        ha, hb = self.h[i], self.h[j]
-        ca, sa = np.cos(ha), np.sin(ha)
-        cb, sb = np.cos(hb), np.sin(hb)
-        sep = np.abs(ca * (self.y[j] - self.y[i]) - sa * (self.x[j] - self.x[i]))
-        # b's half extent on a's lateral axis: L/2 |sin(hb - ha)| + W/2 |cos(hb - ha)|.
-        sin_d, cos_d = sb * ca - cb * sa, cb * ca + sb * sa
-        ext = (
-            self.width[i] / 2
-            + self.length[j] / 2 * np.abs(sin_d)
-            + self.width[j] / 2 * np.abs(cos_d)
-        )
-        va, vb = self.v[i] * dt, self.v[j] * dt
-        vp = np.abs(ca * (va * sa - vb * sb) - sa * (va * ca - vb * cb))
-        keep = np.nonzero(sep - ext - vp <= 1e-6)[0]
-        return i[keep], j[keep]
+    def _set_impact(self, row: int, shift: np.ndarray) -> None:
+        """Vehicle.impact: applied (and the vehicle crashed) at its next step."""
+        self.ix[row], self.iy[row] = shift
+        self.pending[row] = True
+        self._any_pending = True
 
     def _polygon(self, row: int) -> np.ndarray:
         """RoadObject.polygon of a row."""
@@ -573,78 +619,31 @@ class FastTraffic(TrafficCore):
     def _velocity(self, row: int) -> np.ndarray:
         return self.v[row] * np.array([np.cos(self.h[row]), np.sin(self.h[row])])
 
-    def _sat(self, i: np.ndarray, j: np.ndarray, dt: float):
-        """utils.are_polygons_intersecting for many pairs at once (same axes, same order)."""
-        corners = []
-        for rows in (i, j):
-            c, s = np.cos(self.h[rows]), np.sin(self.h[rows])
-            hl, hw = self.length[rows] / 2, self.width[rows] / 2
-            px = np.stack([-hl, -hl, hl, hl, -hl], axis=1)
-            py = np.stack([-hw, hw, hw, -hw, -hw], axis=1)
-            cx = c[:, None] * px + (-s)[:, None] * py + self.x[rows, None]
-            cy = s[:, None] * px + c[:, None] * py + self.y[rows, None]
-            corners.append((cx, cy))
-        (ax, ay), (bx, by) = corners
-        # Edge normals of a then b: [-(p2y - p1y), p2x - p1x], normalised.
-        nx = np.concatenate([ay[:, :-1] - ay[:, 1:], by[:, :-1] - by[:, 1:]], axis=1)
-        ny = np.concatenate([ax[:, 1:] - ax[:, :-1], bx[:, 1:] - bx[:, :-1]], axis=1)
-        norm = np.sqrt(nx * nx + ny * ny)
-        nx, ny = nx / norm, ny / norm
-        proj_a = ax[:, None, :] * nx[:, :, None] + ay[:, None, :] * ny[:, :, None]
-        proj_b = bx[:, None, :] * nx[:, :, None] + by[:, None, :] * ny[:, :, None]
-        min_a, max_a = proj_a.min(axis=2), proj_a.max(axis=2)
-        min_b, max_b = proj_b.min(axis=2), proj_b.max(axis=2)
-        static = np.where(min_a < min_b, min_b - max_a, min_a - max_b)
-        intersecting = ~(static > 0).any(axis=1)
-        va, vb = self.v[i], self.v[j]
-        dispx = va * np.cos(self.h[i]) * dt - vb * np.cos(self.h[j]) * dt
-        dispy = va * np.sin(self.h[i]) * dt - vb * np.sin(self.h[j]) * dt
-        vp = nx * dispx[:, None] + ny * dispy[:, None]
-        min_a = np.where(vp < 0, min_a + vp, min_a)
-        max_a = np.where(vp < 0, max_a, max_a + vp)
-        moving = np.where(min_a < min_b, min_b - max_a, min_a - max_b)
-        margin = moving.max(axis=1)
-        will = ~(margin > 0)
-        best = np.abs(moving).argmin(axis=1)
-        rows = np.arange(len(i))
-        bnx, bny = nx[rows, best], ny[rows, best]
-        dcx = ((ax[:, 0] + ax[:, 1]) + ax[:, 2] + ax[:, 3]) / 4 - (
-            (bx[:, 0] + bx[:, 1]) + bx[:, 2] + bx[:, 3]
-        ) / 4
-        dcy = ((ay[:, 0] + ay[:, 1]) + ay[:, 2] + ay[:, 3]) / 4 - (
-            (by[:, 0] + by[:, 1]) + by[:, 2] + by[:, 3]
-        ) / 4
-        sign = np.where(dcx * bnx + dcy * bny > 0, 1.0, -1.0)
-        distance = np.abs(moving[rows, best])
-        translation = np.stack([distance * sign * bnx, distance * sign * bny], axis=1)
-        return intersecting, will, translation, margin
-
-    # ------------------------------------------------------------------ resolution
-    def _resolve(self, crashed: np.ndarray) -> StepEvents:
+    def _resolve(self, crashed: list[int]) -> StepEvents:
         """HighwayEnvTraffic.step's resolution: count, report, recycle (same order, same RNG).
 
         Traffic-traffic collisions are reported once per touching pair, at its midpoint.
         """
         events = StepEvents()
         ego = self.ego
-        crashed_rows = np.nonzero(crashed)[0]
-        hits: set[int] = set()
-        if ego.crashed:
-            hits = {int(row) for row in crashed_rows if self._touching(int(row), 0)}
-            events.ego_collisions = max(len(hits), 1)
-            ego.crashed = False
-            ego.impact = None
-        others = [int(row) for row in crashed_rows if int(row) not in hits]
-        events.traffic_collision_x = [
-            float(self.x[a] + self.x[b]) / 2
-            for k, a in enumerate(others)
-            for b in others[k + 1 :]
-            if self._touching(a, b)
-        ]
-        ego_x = float(self.x[0])
-        for uid in self.uid[crashed_rows].tolist():
-            row = int(np.nonzero(self.uid == uid)[0][0])
-            self._recycle(row, ahead=bool(self.x[row] < ego_x))
+        if crashed or ego.crashed:
+            hits: set[int] = set()
+            if ego.crashed:
+                hits = {row for row in crashed if self._touching(row, 0)}
+                events.ego_collisions = max(len(hits), 1)
+                ego.crashed = False
+                ego.impact = None
+            others = [row for row in crashed if row not in hits]
+            events.traffic_collision_x = [
+                float(self.x[a] + self.x[b]) / 2
+                for k, a in enumerate(others)
+                for b in others[k + 1 :]
+                if self._touching(a, b)
+            ]
+            ego_x = float(self.x[0])
+            for uid in self.uid[crashed].tolist():
+                row = int(np.flatnonzero(self.uid == uid)[0])
+                self._recycle(row, ahead=bool(self.x[row] < ego_x))
         self._recycle_out_of_window()
         return events
 
@@ -655,14 +654,17 @@ class FastTraffic(TrafficCore):
     def _recycle_out_of_window(self) -> None:
         while self._missing and self._spawn(ahead=bool(self.rng.integers(2))):
             self._missing -= 1
-        ego_x = float(self.x[0])
-        lo, hi = ego_x + self.params.window[0], ego_x + self.params.window[1]
-        traffic_x = self.x[1:]
-        out = np.nonzero((traffic_x < lo) | (traffic_x > hi))[0]
-        if not len(out):
+        if len(self.x) == 1:
             return
-        for uid, x in zip(self.uid[out + 1].tolist(), traffic_x[out].tolist(), strict=True):
-            row = int(np.nonzero(self.uid == uid)[0][0])
+        xs = self._row_lists()[0]
+        lo, hi = xs[0] + self.params.window[0], xs[0] + self.params.window[1]
+        traffic_x = xs[1:]
+        if min(traffic_x) >= lo and max(traffic_x) <= hi:
+            return
+        uids = self.uid[1:].tolist()
+        out = [(uid, x) for uid, x in zip(uids, traffic_x, strict=True) if x < lo or x > hi]
+        for uid, x in out:
+            row = int(np.flatnonzero(self.uid == uid)[0])
             self._recycle(row, ahead=x < lo)
 
     def _recycle(self, row: int, ahead: bool) -> None:
@@ -694,15 +696,14 @@ class FastTraffic(TrafficCore):
         return self._snap
 
     def leader(self, x: float, lane: int) -> tuple[float, float] | None:
-        snap = self.snapshot()
-        dx = snap.x - x
-        ahead = np.where((snap.lane == lane) & (dx > 0), dx, np.inf)
-        if not len(ahead):
-            return None
-        best = int(np.argmin(ahead))
-        if ahead[best] == np.inf:
-            return None
-        return float(dx[best]), float(snap.speed[best])
+        """As HighwayEnvTraffic.leader (the first of equals in list order), in plain Python."""
+        xs, _, _, vs, lanes = self._row_lists()
+        best = None
+        for row in range(1, len(xs)):
+            dx = xs[row] - x
+            if dx > 0 and lanes[row] == lane and (best is None or dx < best[0]):
+                best = (dx, vs[row])
+        return best
 
     def sync_render(self) -> None:
         """Put one highway-env IDMVehicle per row on the road, where the arrays have it."""
