@@ -340,3 +340,85 @@ def test_cli_rejects_a_misspelt_key(tmp_path):
     proc = _cli(f"out_dir={tmp_path}", "bootstrp.seed=1")
     assert proc.returncode != 0
     assert "bootstrp" in proc.stderr
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def server(tmp_path):
+    """A real `mlflow server` on 127.0.0.1 with its own SQLite store and served artifacts."""
+    import time
+    import urllib.request
+
+    port = _free_port()
+    cmd = [
+        str(Path(sys.executable).with_name("mlflow")),
+        "server",
+        "--backend-store-uri",
+        f"sqlite:///{tmp_path / 'server.db'}",
+        "--artifacts-destination",
+        str(tmp_path / "served"),
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--workers",
+        "1",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2):
+                    break
+            except OSError:
+                if time.time() > deadline or proc.poll() is not None:
+                    raise RuntimeError("mlflow server did not come up") from None
+                time.sleep(0.5)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+@pytest.mark.slow
+def test_report_against_a_tracking_server(server, tmp_path):
+    client = MlflowClient(tracking_uri=server)
+    exp_id = client.create_experiment("lcbench")
+    for method, rules in (("dqn", "off"), ("rule_dqn", "on")):
+        for s in (0, 1):
+            tr = _log_run(
+                client,
+                exp_id,
+                _tags(method, "paper", rules, s, "train", "paper_table"),
+                _train_metrics(method, s),
+            )
+            _log_run(
+                client,
+                exp_id,
+                _tags(method, "paper", rules, s, "test", "paper_table", tr),
+                _test_metrics(method, s),
+            )
+    cfg = ReportConfig(
+        tracking_uri=server,
+        out_dir=str(tmp_path / "out"),
+        progress=False,
+        bootstrap=BootstrapConfig(n_resamples=500),
+        gif=GifConfig(enabled=False),
+    )
+    res = build_report(cfg)
+    rows = {r["method"]: r for r in _rows(res.out_dir / "paper_table.csv")}
+    assert float(rows["dqn"]["avg_speed_mph"]) == pytest.approx(40.5)
+    assert float(rows["rule_dqn"]["safety_rate"]) == pytest.approx(0.85)
+    # The report run's artifacts went through the server's artifact proxy.
+    top = {a.path for a in client.list_artifacts(res.report_run_id)}
+    assert "index.html" in top
+    assert any((tmp_path / "served").rglob("index.html"))
