@@ -41,9 +41,10 @@ _LANE_KEY_SPAN = 1.0e6
 _PAD = np.array([-2, -2])
 
 
-def _clip(a, low, high):
-    """np.clip without its wrapper's overhead (bounds are ordered, values finite)."""
-    return np.minimum(np.maximum(a, low), high)
+try:  # np.clip's ufunc, without the wrapper's overhead
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip
 
 
 def _not_zero(a: np.ndarray, eps: float = 1e-2) -> np.ndarray:
@@ -107,6 +108,8 @@ class FastTraffic(TrafficCore):
         self.lane_heading = float(lanes[0].heading)
         limits = [lane.speed_limit for lane in lanes]
         self.speed_limit = np.array([np.inf if s is None else s for s in limits], dtype=float)
+        self._lane_y_list = self.lane_y.tolist()
+        self._lane_width_list = self.lane_width.tolist()
 
     # ------------------------------------------------------------------ rows
     def _resize(self, n: int) -> None:
@@ -144,6 +147,7 @@ class FastTraffic(TrafficCore):
         self._length_list = self.length.tolist()
         self._width_list = self.width.tolist()
         self._max_diag = max(self._diag_list, default=0.0)
+        self._half_length = self.length / 2
 
     def _traffic_rows(self, cars: list[tuple[float, int, float, float, float]]) -> dict:
         """Rows for new IDM vehicles (x, lane, speed, desired, timer) at their lane centre."""
@@ -313,7 +317,7 @@ class FastTraffic(TrafficCore):
             return np.zeros(0), np.zeros(0)
         x, v, h, lane, tlane = self.x, self.v, self.h, self.lane, self.tlane
         c, s = np.cos(h), np.sin(h)
-        tv = np.minimum(np.maximum(self.tv, 0.0), self.speed_limit[lane])
+        tv = _clip(self.tv, 0.0, self.speed_limit[lane])
         # abs(not_zero(tv)) is max(tv, 0.01) for tv >= 0.
         ratio = np.maximum(v, 0.0) / np.maximum(tv, 1e-2)
         k = {"x": x, "v": v, "c": c, "s": s, "vx": v * c, "vy": v * s, "ratio": ratio}
@@ -358,11 +362,9 @@ class FastTraffic(TrafficCore):
         acc = self._idm(e, f, delta, k)
         a_own = acc[: n - 1]
         new_tlane = tlane
+        changers = []
         if nf:
-            m = 2 * nf
-            mobil = acc[n - 1 + nc :]
-            new_tlane, choice = self._mobil(firing, a_own, mobil, m)
-            self_pred_a = mobil[2 * m : 3 * m]
+            new_tlane, changers = self._mobil(firing, a_own, acc[n - 1 + nc :], 2 * nf)
         if nc:
             new_tlane = self._abort(changing, new_tlane, k)
 
@@ -372,12 +374,11 @@ class FastTraffic(TrafficCore):
             in_change = new_tlane[1:] != t_lane
             target_a = np.full(n - 1, np.inf)
             target_a[changing - 1] = acc[n - 1 : n - 1 + nc]
-            if nf:
-                picked = choice >= 0
-                target_a[firing[picked] - 1] = self_pred_a[choice[picked]]
+            for row, value in changers:
+                target_a[row - 1] = value
             final = np.where(in_change, np.minimum(final, target_a), final)
         self.tlane = new_tlane
-        final = np.minimum(np.maximum(final, -self.acc_max), self.acc_max)
+        final = _clip(final, -self.acc_max, self.acc_max)
         return final, self._steering(new_tlane)
 
     def _uniform_delta(self) -> float | None:
@@ -393,44 +394,49 @@ class FastTraffic(TrafficCore):
         return self._traffic_rows_cache
 
     def _mobil(self, firing: np.ndarray, a_own: np.ndarray, acc: np.ndarray, m: int):
-        """change_lane_policy's MOBIL part for the rows whose timer fired.
+        """change_lane_policy's MOBIL part for the (few) rows whose timer fired, in Python.
 
         acc holds, for the left then the right side of each firing row: the new follower's
         acceleration now, the same behind the changer, the changer's own behind its new leader,
         then (with politeness) the old follower's now and after. The right lane wins when both
-        qualify, as the stock loop assigns left first and then right.
+        qualify, as the stock loop assigns left first and then right. Returns the new target
+        lanes and, per changer, its row and its acceleration behind the new leader.
         """
-        nfa, nfpa, spa = acc[:m], acc[m : 2 * m], acc[2 * m : 3 * m]
-        lane = self.lane[firing]
-        sides = np.concatenate([lane - 1, lane + 1])
-        rows = np.concatenate([firing, firing])
-        side_safe = _clip(sides, 0, self.n_lanes - 1)
-        s_local = self.x[rows] - self.x0
-        reachable = (
-            np.abs(self.y[rows] - self.lane_y[side_safe]) <= 2 * self.lane_width[side_safe]
-        ) & ((s_local >= 0) & (s_local < self.lane_length + AbstractLane.VEHICLE_LENGTH))
-        jerk = spa - a_own[rows - 1]
-        if self.politeness != 0:
-            nf = len(firing)
-            ofa, ofpa = acc[3 * m : 3 * m + nf], acc[3 * m + nf : 3 * m + 2 * nf]
-            ofpa, ofa = np.tile(ofpa, 2), np.tile(ofa, 2)
-            jerk = jerk + self.politeness * (nfpa - nfa + ofpa - ofa)
-        ok = (
-            (sides >= 0)
-            & (sides < self.n_lanes)
-            & reachable
-            & (np.abs(self.v[rows]) >= 1)
-            & ~(nfpa < -self.max_braking)
-            & ~(jerk < self.min_gain)
-        )
-        half = len(firing)
-        choice = np.where(
-            ok[half:], np.arange(half, 2 * half), np.where(ok[:half], np.arange(half), -1)
-        )
+        nf = len(firing)
+        accl = acc.tolist()
+        nfa, nfpa, spa = accl[:m], accl[m : 2 * m], accl[2 * m : 3 * m]
+        rows = firing.tolist()
+        lanes = self.lane[firing].tolist()
+        xs, ys, vs = self.x[firing].tolist(), self.y[firing].tolist(), self.v[firing].tolist()
+        own = a_own[firing - 1].tolist()
+        lane_y, lane_width = self._lane_y_list, self._lane_width_list
+        s_max = self.lane_length + AbstractLane.VEHICLE_LENGTH
         targets = self.tlane.copy()
-        targets[firing] = np.where(choice >= 0, sides[np.maximum(choice, 0)], lane)
+        changers = []
+        for k, row in enumerate(rows):
+            lane, chosen = lanes[k], -1
+            s_local = xs[k] - self.x0
+            for q, side in ((k, lane - 1), (nf + k, lane + 1)):
+                if not 0 <= side < self.n_lanes:
+                    continue
+                if not (abs(ys[k] - lane_y[side]) <= 2 * lane_width[side] and 0 <= s_local < s_max):
+                    continue  # is_reachable_from
+                if abs(vs[k]) < 1:
+                    continue
+                if nfpa[q] < -self.max_braking:
+                    continue
+                jerk = spa[q] - own[k]
+                if self.politeness != 0:
+                    ofa, ofpa = accl[3 * m + k], accl[3 * m + nf + k]
+                    jerk = jerk + self.politeness * (nfpa[q] - nfa[q] + ofpa - ofa)
+                if jerk < self.min_gain:
+                    continue
+                chosen = q
+            if chosen >= 0:
+                targets[row] = lane - 1 if chosen < nf else lane + 1
+                changers.append((row, spa[chosen]))
         self.timer[firing] = 0.0
-        return targets, choice
+        return targets, changers
 
     def _abort(self, changing: np.ndarray, post: np.ndarray, k: dict) -> np.ndarray:
         """The abort rule, in list order: who changes into my target lane just ahead of me?
@@ -470,11 +476,11 @@ class FastTraffic(TrafficCore):
         """ControlledVehicle.steering_control towards each traffic row's target lane."""
         v, h = self.v[1:], self.h[1:]
         lateral = self.y[1:] - self.lane_y[tlane[1:]]
-        v_nz = _not_zero(v)
-        heading_command = np.arcsin(_clip(-self.kp_lateral * lateral / v_nz, -1, 1))
+        v_nz = v if v.min() > 1e-2 else _not_zero(v)
+        heading_command = np.arcsin(_clip(-self.kp_lateral * lateral / v_nz, -1.0, 1.0))
         heading_ref = self.lane_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
         rate = self.kp_heading * (((heading_ref - h) + np.pi) % (2 * np.pi) - np.pi)
-        slip = np.arcsin(_clip(self.length[1:] / 2 / v_nz * rate, -1, 1))
+        slip = np.arcsin(_clip(self._half_length[1:] / v_nz * rate, -1.0, 1.0))
         steering = np.arctan(2 * np.tan(slip))
         return _clip(steering, -self.max_steering, self.max_steering)
 
@@ -502,7 +508,7 @@ class FastTraffic(TrafficCore):
             hit = np.flatnonzero(self.pending)
             self.x[hit] += self.ix[hit]
             self.y[hit] += self.iy[hit]
-        self.h[1:] += v * np.sin(beta) / (self.length[1:] / 2) * dt
+        self.h[1:] += v * np.sin(beta) / self._half_length[1:] * dt
         self.v[1:] += acceleration * dt
         self.timer[1:] += dt
         self.lane[1:] = np.abs(self.y[1:, None] - self.lane_y).argmin(axis=1)
