@@ -231,6 +231,7 @@ def test_paper_table_numbers_match_the_store(report):
     ro = rows["rules_only"]
     assert float(ro["safety_rate"]) == 1.0 and float(ro["safety_rate_lo"]) == 1.0
     assert int(rows["keep_lane"]["n_seeds"]) == 0 and rows["keep_lane"]["avg_speed_mph"] == ""
+    assert "paper_collisions_per_100km" not in rows["dqn"]
 
 
 def test_paper_markdown_and_latex(report):

@@ -142,7 +142,9 @@ def paper_table(stats: pd.DataFrame, boot: BootstrapConfig, methods=METHODS) -> 
         rows.append(row)
     cols = ["method", "label", "n_seeds", "seeds"]
     for m in METRICS:
-        cols += [m.key, f"{m.key}_lo", f"{m.key}_hi", f"paper_{m.key}"]
+        cols += [m.key, f"{m.key}_lo", f"{m.key}_hi"]
+        if m.key in PAPER_VALUES["dqn"]:  # the paper gives no collision distance
+            cols.append(f"paper_{m.key}")
     return pd.DataFrame(rows).reindex(columns=cols)
 
 
