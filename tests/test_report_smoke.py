@@ -42,7 +42,14 @@ def test_report_from_smoke_pipeline(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     for method in ("dqn", "rule_dqn", "keep_lane"):
         _run(
-            ["pipelines.train", "experiment=smoke", f"method={method}", "seed=0", "progress=false"],
+            [
+                "pipelines.train",
+                "experiment=smoke",
+                f"method={method}",
+                "seed=0",
+                "progress=false",
+                f"hydra.run.dir={tmp_path / 'hydra'}",
+            ],
             uri,
         )
     out = tmp_path / "report"
