@@ -36,7 +36,8 @@ EXIT_BAD_INPUT = 2
 # plugins' schemas (DESIGN.md fixes the names); Hydra still validates them against the schemas.
 warnings.filterwarnings("ignore", message="(?s).*is validated against ConfigStore schema")
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-logging.getLogger("torchrl").setLevel(logging.WARNING)
+for noisy in ("torchrl", "mlflow", "alembic"):  # INFO chatter (store creation, buffer init)
+    logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 class BadInput(Exception):
@@ -82,12 +83,13 @@ def to_container(cfg: DictConfig) -> dict:
 def precheck(argv: list[str], config_name: str) -> None:
     """Compose and validate a single run's config before Hydra starts the job, so a typo or a
     bad group option gives one line instead of Hydra's multi-line report."""
-    if any(a in ("-m", "--multirun") or a.startswith(("-", "hydra")) for a in argv):
-        return  # sweeps, --help, --cfg, hydra.* overrides: let Hydra handle them
+    if any(a.startswith("-") for a in argv):
+        return  # --multirun sweeps, --help, --cfg ...: Hydra handles them (and reports a point)
+    overrides = [a for a in argv if not a.startswith(("hydra.", "hydra/", "+hydra", "~hydra"))]
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-            to_container(compose(config_name, overrides=argv))
+            to_container(compose(config_name, overrides=overrides))
     except (HydraException, OmegaConfBaseException, ConfigError, ValueError) as exc:
         fail(exc)
     finally:

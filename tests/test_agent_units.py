@@ -1,0 +1,142 @@
+"""Fast unit tests of the agent's parts: network shapes, epsilon schedules, replay memories."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from lcbench.agents.envs import episode_seed
+from lcbench.agents.epsilon import epsilon_report, epsilon_staged, make_schedule
+from lcbench.agents.network import LaneChangeQNet, make_actor
+from lcbench.agents.replay import Memory
+
+
+def test_network_has_the_paper_layer_shapes():
+    net = LaneChangeQNet()
+    convs = [m for m in net.conv if isinstance(m, torch.nn.Conv2d)]
+    assert [tuple(c.weight.shape) for c in convs] == [(64, 1, 4, 2), (64, 64, 4, 2), (3, 64, 1, 1)]
+    assert all(c.stride == (1, 1) and c.padding == (0, 0) for c in convs)
+    dense = [m for m in net.head if isinstance(m, torch.nn.Linear)]
+    assert [(d.in_features, d.out_features) for d in dense] == [(117 + 3, 256), (256, 64), (64, 3)]
+    x = torch.zeros(5, 1, 45, 3)
+    shapes = []
+    for layer in net.conv:
+        x = layer(x)
+        shapes.append(tuple(x.shape[1:]))
+    assert shapes[0] == (64, 42, 2) and shapes[2] == (64, 39, 1) and shapes[4] == (3, 39, 1)
+    assert shapes[-1] == (117,)
+    assert net(torch.zeros(5, 45, 3), torch.zeros(5, 3)).shape == (5, 3)
+
+
+def test_actor_is_greedy_over_q_values():
+    actor = make_actor()
+    td = actor(TensorDict(grid=torch.rand(4, 45, 3), ego=torch.rand(4, 3), batch_size=[4]))
+    assert torch.equal(td["action"], td["action_value"].argmax(-1))
+    assert td["action"].dtype == torch.int64
+
+
+def test_report_epsilon_schedule():
+    assert epsilon_report(0) == 1.0
+    assert epsilon_report(1) == pytest.approx(0.99985)
+    assert epsilon_report(1000) == pytest.approx(0.99985**1000)  # ~0.861
+    assert epsilon_report(10_000) == pytest.approx(0.2231, abs=1e-4)
+    floor_at = math.ceil(math.log(0.03) / math.log(0.99985))  # ~23,376 updates
+    assert epsilon_report(floor_at - 1) > 0.03
+    assert epsilon_report(floor_at) == 0.03
+    assert epsilon_report(33_000) == 0.03
+
+
+def test_staged_epsilon_schedule_uses_the_codes_floors():
+    assert epsilon_staged(20_000, episode=10) == 0.3  # 0.99985**20000 = 0.0498 < 0.3
+    assert epsilon_staged(20_000, episode=39) == 0.3
+    assert epsilon_staged(20_000, episode=40) == 0.1
+    assert epsilon_staged(20_000, episode=70) == pytest.approx(0.99985**20_000)
+    assert epsilon_staged(30_000, episode=70) == 0.03
+    assert epsilon_staged(100, episode=0) == pytest.approx(0.99985**100)
+    cfg = {"schedule": "staged", "start": 1.0, "decay": 0.99985, "floor": 0.03}
+    cfg["staged_floors"] = [[40.0, 0.3], [70.0, 0.1]]
+    assert make_schedule(cfg)(20_000, 50) == 0.1
+    assert make_schedule({**cfg, "schedule": "report"})(20_000, 50) == pytest.approx(0.0498, 1e-2)
+
+
+def _transition(i: int, action: int) -> TensorDict:
+    return TensorDict(
+        {
+            "grid": torch.full((1, 45, 3), float(i)),
+            "ego": torch.rand(1, 3),
+            "action": torch.tensor([action]),
+            "episode_stats": torch.zeros(1, 7, dtype=torch.float64),  # not stored
+            "next": {
+                "grid": torch.rand(1, 45, 3),
+                "ego": torch.rand(1, 3),
+                "reward": torch.rand(1, 1),
+                "done": torch.zeros(1, 1, dtype=torch.bool),
+                "terminated": torch.zeros(1, 1, dtype=torch.bool),
+            },
+        },
+        [1],
+    )
+
+
+def test_two_memories_give_8_plus_8():
+    memory = Memory(size=20_000, batch_size=16, two=True)
+    for i in range(100):
+        memory.add(_transition(i, action=0))
+        assert not memory.ready()  # no lane-change transitions yet
+    for i in range(7):
+        memory.add(_transition(100 + i, action=1 + i % 2))
+    assert not memory.ready()
+    memory.add(_transition(107, action=2))
+    assert memory.ready()
+    batch = memory.sample()
+    assert batch.batch_size == torch.Size([16])
+    assert int((batch["action"] == 0).sum()) == 8
+    assert int((batch["action"] != 0).sum()) == 8
+    assert "episode_stats" not in batch.keys()
+
+
+def test_one_uniform_buffer_option():
+    memory = Memory(size=50, batch_size=16, two=False)
+    for i in range(20):
+        memory.add(_transition(i, action=0))
+    assert memory.ready() and memory.sample().batch_size == torch.Size([16])
+
+
+def test_memory_checkpoint_round_trip_after_wrapping():
+    """Saved with torch.save, loaded with weights_only=True: same contents, cursor, samples."""
+    memory = Memory(size=5, batch_size=4)
+    for i in range(13):
+        memory.add(_transition(i, action=i % 3))
+    buffer = io.BytesIO()
+    torch.save(memory.state_dict(), buffer)
+    buffer.seek(0)
+    restored = Memory(size=5, batch_size=4)
+    restored.load_state_dict(torch.load(buffer, weights_only=True))
+    for name in memory.buffers:
+        a, b = memory.buffers[name], restored.buffers[name]
+        assert len(a) == len(b)
+        assert torch.equal(a.storage[: len(a)]["grid"], b.storage[: len(b)]["grid"])
+    torch.manual_seed(3)
+    first = memory.sample()
+    torch.manual_seed(3)
+    second = restored.sample()
+    assert torch.equal(first["grid"], second["grid"])
+    assert torch.equal(first["next", "reward"], second["next", "reward"])
+    for i in range(4):  # the ring buffers go on writing at the same place
+        memory.add(_transition(100 + i, action=1))
+        restored.add(_transition(100 + i, action=1))
+    for name in memory.buffers:
+        assert torch.equal(
+            memory.buffers[name].storage[:]["grid"], restored.buffers[name].storage[:]["grid"]
+        )
+
+
+def test_episode_seeds_are_distinct_and_disjoint_between_stages():
+    train = {episode_seed(s, "train", e) for s in range(5) for e in range(200)}
+    test = {episode_seed(s, "test", e) for s in range(5) for e in range(200)}
+    assert len(train) == 1000 and len(test) == 1000
+    assert not train & test

@@ -1,0 +1,167 @@
+"""The Hydra config tree composes for every group option, and bad input fails in one line."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
+from omegaconf.errors import OmegaConfBaseException
+
+from lcbench.config import ConfigError
+from lcbench.env.config import DEFAULTS
+from pipelines._common import CONF_DIR, to_container
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _compose(*overrides: str) -> dict:
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return to_container(compose("config", overrides=list(overrides)))
+
+
+@pytest.mark.parametrize(
+    "method,rules",
+    [
+        ("dqn", False),
+        ("rule_dqn", True),
+        ("rules_only", True),
+        ("keep_lane", False),
+        ("mobil", False),
+    ],
+)
+def test_methods_set_the_rule_filter(method, rules):
+    cfg = _compose(f"method={method}")
+    assert cfg["method"]["name"] == method
+    assert cfg["env"]["rules"]["enabled"] is rules
+
+
+@pytest.mark.parametrize(
+    "reward",
+    [
+        "paper",
+        "original_code",
+        "chain_collision",
+        "no_lane_change_cost",
+        "speed_only",
+        "heavy_collision",
+    ],
+)
+def test_reward_group_sets_the_env_reward(reward):
+    assert _compose(f"reward={reward}")["env"]["reward"] == reward
+
+
+def test_env_keys_are_the_contract_names():
+    for env in ("udacity", "smoke", "dense", "sparse"):
+        cfg = _compose(f"env={env}")
+        assert set(cfg["env"]) == set(DEFAULTS), env
+    assert _compose("env=smoke")["env"]["lap_length_m"] == 300.0
+
+
+def test_paper_defaults():
+    cfg = _compose()
+    agent = cfg["agent"]
+    assert (agent["lr"], agent["gamma"], agent["batch_size"]) == (0.00025, 0.9, 16)
+    assert agent["two_memories"] and agent["memory_size"] == 20_000
+    assert agent["target_update_every"] == 10
+    assert agent["epsilon"]["schedule"] == "report"
+    assert (cfg["train"]["episodes"], cfg["test"]["episodes"]) == (100, 10)
+    assert cfg["env"]["lap_length_m"] == 6946.0
+
+
+def test_experiments_compose_with_their_sweeps():
+    for name in ("paper_table", "reward_ablation", "smoke"):
+        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", overrides=[f"experiment={name}"], return_hydra_config=True)
+        assert cfg.experiment_name == name
+        assert "method" in cfg.hydra.sweeper.params
+    smoke = _compose("experiment=smoke")
+    assert smoke["env"]["lap_length_m"] == 300.0 and smoke["train"]["episodes"] == 2
+
+
+@pytest.mark.parametrize(
+    "override,error",
+    [
+        ("method=nope", HydraException),
+        ("reward=nope", HydraException),
+        ("agent.lrr=1", HydraException),
+        ("agent.lr=abc", HydraException),
+        ("agent.lr=0", ConfigError),
+        ("train.episodes=0", ConfigError),
+        ("env.reward=nope", ConfigError),
+        ("env.lanes_count=4", ConfigError),
+    ],
+)
+def test_bad_values_fail_at_composition(override, error):
+    with pytest.raises((error, OmegaConfBaseException)):
+        _compose(override)
+
+
+def _cli(*args: str, env: dict | None = None, timeout: float = 120):
+    return subprocess.run(
+        [sys.executable, "-m", "pipelines.train", *args],
+        cwd=REPO,
+        env={**os.environ, **(env or {})},
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["method=nope"], "Could not find 'method/nope'"),
+        (["reward=nope"], "Could not find 'reward/nope'"),
+        (["train.episodes=-1"], "train.episodes=-1: must be positive"),
+        (["agent.lr=0"], "agent.lr=0.0: must be positive"),
+        (["agent.lrr=1"], "Key 'lrr' not in 'AgentConfig'"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_nonzero(args, needle, tmp_path):
+    db = tmp_path / "mlflow.db"
+    proc = _cli(*args, f"tracking.uri=sqlite:///{db}", f"hydra.run.dir={tmp_path}")
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    assert not db.exists()  # failed before touching the store, let alone simulating
+
+
+def test_cli_unreachable_tracking_server(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = _cli("env=smoke", f"tracking.uri=http://127.0.0.1:{port}", f"hydra.run.dir={tmp_path}")
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "is not reachable" in lines[0], proc.stderr
+
+
+def test_evaluate_without_a_train_run_fails_cleanly(tmp_path):
+    db = tmp_path / "mlflow.db"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.evaluate",
+            "method=rule_dqn",
+            "env=smoke",
+            f"tracking.uri=sqlite:///{db}",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "no finished train run" in lines[0], proc.stderr
+    with sqlite3.connect(db) as con:  # the store exists now, but holds no run
+        assert con.execute("select count(*) from runs").fetchone()[0] == 0

@@ -1,0 +1,125 @@
+"""End to end: the smoke sweep trains and tests every method into a temp SQLite store.
+
+One `--multirun experiment=smoke` (two joblib workers) and one `pipelines.evaluate`; then every
+contract metric is looked up in MLflow.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+TRAIN_METRICS = [
+    "train/avg_speed_mph",
+    "train/lane_changes",
+    "train/collisions",
+    "train/return",
+    "train/epsilon",
+    "train/rule_vetoes",
+    "train/decisions",
+    "train/chain_collisions",
+    "train/distance_m",
+]
+TEST_METRICS = [
+    "test/avg_speed_mph",
+    "test/lane_changes",
+    "test/collisions",
+    "test/chain_collisions",
+    "test/distance_m",
+    "test/return",
+    "test/rule_vetoes",
+    "test/decisions",
+]
+SUMMARIES = ["test/safety_rate", "test/mean_avg_speed_mph", "test/mean_lane_changes"]
+METHODS = ["dqn", "rule_dqn", "rules_only", "keep_lane", "mobil"]
+
+
+def _run(module: str, *args: str, uri: str, cwd: Path) -> subprocess.CompletedProcess:
+    proc = subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=REPO,
+        env={**os.environ, "MLFLOW_TRACKING_URI": uri},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return proc
+
+
+def test_smoke_sweep_logs_every_contract_metric(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    _run(
+        "pipelines.train",
+        "--multirun",
+        "experiment=smoke",
+        "seed=0",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        uri=uri,
+        cwd=tmp_path,
+    )
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("lcbench")
+    runs = client.search_runs([exp.experiment_id], max_results=100)
+    assert all(r.info.status == "FINISHED" for r in runs)
+    by = {(r.data.tags["lcbench.method"], r.data.tags["lcbench.stage"]): r for r in runs}
+    assert sorted(by) == sorted(
+        [(m, "test") for m in METHODS] + [("dqn", "train"), ("rule_dqn", "train")]
+    )
+    for method in ("dqn", "rule_dqn"):
+        train = by[(method, "train")]
+        assert train.data.tags["lcbench.rules"] == ("on" if method == "rule_dqn" else "off")
+        assert train.data.tags["lcbench.experiment"] == "smoke"
+        for key in TRAIN_METRICS:
+            assert [m.step for m in client.get_metric_history(train.info.run_id, key)] == [0, 1]
+        artifacts = {a.path for a in client.list_artifacts(train.info.run_id)}
+        assert {"config.yaml", "checkpoints", "model"} <= artifacts
+        assert by[(method, "test")].data.tags["lcbench.train_run_id"] == train.info.run_id
+    for method in METHODS:
+        test = by[(method, "test")]
+        for key in TEST_METRICS:
+            assert [m.step for m in client.get_metric_history(test.info.run_id, key)] == [0, 1]
+        for key in SUMMARIES:
+            assert key in test.data.metrics
+        assert 0.0 <= test.data.metrics["test/safety_rate"] <= 1.0
+    assert by[("keep_lane", "test")].data.metrics["test/mean_lane_changes"] == 0
+
+    # the test stage alone, on the finished train run, with more test episodes
+    _run(
+        "pipelines.evaluate",
+        "experiment=smoke",
+        "method=rule_dqn",
+        "seed=0",
+        "test.episodes=3",
+        f"hydra.run.dir={tmp_path / 'eval'}",
+        uri=uri,
+        cwd=tmp_path,
+    )
+    tests = client.search_runs(
+        [exp.experiment_id],
+        "tags.`lcbench.method` = 'rule_dqn' and tags.`lcbench.stage` = 'test'",
+    )
+    assert len(tests) == 2
+    newest = max(tests, key=lambda r: r.info.start_time)
+    assert len(client.get_metric_history(newest.info.run_id, "test/lane_changes")) == 3
+    assert newest.data.tags["lcbench.train_run_id"] == by[("rule_dqn", "train")].info.run_id
+
+    # repeating the sweep finds every run finished and starts none
+    _run(
+        "pipelines.train",
+        "--multirun",
+        "experiment=smoke",
+        "seed=0",
+        f"hydra.sweep.dir={tmp_path / 'sweep2'}",
+        uri=uri,
+        cwd=tmp_path,
+    )
+    assert len(client.search_runs([exp.experiment_id], max_results=100)) == len(runs) + 1
