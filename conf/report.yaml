@@ -1,13 +1,14 @@
 # The report stage (python -m pipelines.report). Schema: lcbench.report.build.ReportConfig,
 # so a misspelt key fails with one line before MLflow is touched.
-# Override on the command line, e.g. `python -m pipelines.report paper_experiment=smoke
-# ablation_experiment=smoke out_dir=/tmp/report gif.enabled=false`.
+# Override on the command line, e.g. `python -m pipelines.report experiment=smoke
+# out_dir=/tmp/report gif.enabled=false`.
 defaults:
   - report_schema
   - _self_
   - override hydra/job_logging: stdout
 
 tracking_uri: null            # null: MLFLOW_TRACKING_URI, else sqlite:///<repo>/mlflow.db
+experiment: null              # shorthand: experiment=smoke sets both experiments below
 mlflow_experiments: null      # MLflow experiment names to read; null: all of them
 paper_experiment: paper_table # lcbench.experiment tag of the paper table's runs
 paper_reward: paper

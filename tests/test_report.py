@@ -296,8 +296,10 @@ def test_report_run_logged_to_mlflow(report, store):
 
 
 def test_empty_store_reports_missing_data(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'empty.db'}"
+    MlflowClient(tracking_uri=uri).search_experiments()  # creates the (empty) store
     cfg = ReportConfig(
-        tracking_uri=f"sqlite:///{tmp_path / 'empty.db'}",
+        tracking_uri=uri,
         out_dir=str(tmp_path / "out"),
         progress=False,
         log_to_mlflow=False,
@@ -423,3 +425,19 @@ def test_report_against_a_tracking_server(server, tmp_path):
     top = {a.path for a in client.list_artifacts(res.report_run_id)}
     assert "index.html" in top
     assert any((tmp_path / "served").rglob("index.html"))
+
+
+def test_cli_fails_in_one_line_without_a_store(tmp_path):
+    proc = _cli(f"out_dir={tmp_path / 'out'}", f"tracking_uri=sqlite:///{tmp_path / 'none.db'}")
+    assert proc.returncode == 1
+    assert (
+        proc.stderr.strip().splitlines()[-1].startswith("report failed: TrackingError: no MLflow")
+    )
+    assert not (tmp_path / "none.db").exists()
+
+
+def test_cli_fails_in_one_line_for_an_unreachable_server(tmp_path):
+    port = _free_port()
+    proc = _cli(f"out_dir={tmp_path / 'out'}", f"tracking_uri=http://127.0.0.1:{port}")
+    assert proc.returncode == 1
+    assert "is not reachable" in proc.stderr.strip().splitlines()[-1]

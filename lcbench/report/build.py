@@ -10,7 +10,7 @@ from __future__ import annotations
 import datetime as _dt
 import logging
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import pandas as pd
@@ -57,6 +57,8 @@ class ReportConfig:
 
     tracking_uri: str | None = None
     out_dir: str = str(REPO_ROOT / "reports")
+    # Shorthand: experiment=smoke reads both tables from the smoke sweep.
+    experiment: str | None = None
     mlflow_experiments: list[str] | None = None
     paper_experiment: str = "paper_table"
     paper_reward: str = "paper"
@@ -285,6 +287,8 @@ def _log_report_run(cfg: ReportConfig, uri: str, out_dir: Path, files: dict[str,
 
 def build_report(cfg: ReportConfig) -> ReportResult:
     """Read MLflow, write every report file under cfg.out_dir, log them to a report run."""
+    if cfg.experiment:
+        cfg = replace(cfg, paper_experiment=cfg.experiment, ablation_experiment=cfg.experiment)
     out = Path(cfg.out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     files = {k: out / v for k, v in FILES.items()}

@@ -165,7 +165,13 @@ def load_runs(
 ) -> RunData:
     """Every FINISHED lcbench run of the given stages, with its per-episode history."""
     uri = resolve_tracking_uri(tracking_uri)
-    client = MlflowClient(tracking_uri=uri)
+    if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
+        # Reading must not create an empty store and then report that nothing ran.
+        raise tracking.TrackingError(
+            f"no MLflow store at {uri.removeprefix('sqlite:///')}: run the train pipeline first, "
+            "or point MLFLOW_TRACKING_URI / tracking_uri at the store"
+        )
+    client = tracking.connect(uri)
     notes: list[str] = []
     exp_ids = _experiment_ids(client, mlflow_experiments)
     rows = []
