@@ -242,11 +242,11 @@ def test_leader_and_snapshot_agree_with_the_stock_core():
                 assert b == pytest.approx(a, abs=1e-9)
 
 
-def _env_run(core: str, decisions: int, render: bool = False):
-    env = LaneChangeEnv(
-        config={"traffic_core": core, "lap_length_m": 1500.0},
-        render_mode="rgb_array" if render else None,
-    )
+def _env_run(core: str, decisions: int, density: float | None, render: bool = False):
+    config = {"traffic_core": core, "lap_length_m": 1500.0}
+    if density is not None:
+        config["traffic_density"] = density
+    env = LaneChangeEnv(config=config, render_mode="rgb_array" if render else None)
     observation, _ = env.reset(seed=4)
     rng = np.random.default_rng(4)
     trace = []
@@ -259,16 +259,23 @@ def _env_run(core: str, decisions: int, render: bool = False):
     return env, trace, frame
 
 
-def test_env_with_fast_core_matches_the_stock_core():
-    _, stock, _ = _env_run("highway_env", 25)
-    env, fast, frame = _env_run("fast", 25, render=True)
+@pytest.mark.parametrize(
+    ("density", "decisions"),
+    [(None, 25), (0.0, 10), (50.0, 10)],  # the default; no traffic; full window (no room)
+)
+def test_env_with_fast_core_matches_the_stock_core(density, decisions):
+    _, stock, _ = _env_run("highway_env", decisions, density)
+    env, fast, frame = _env_run("fast", decisions, density, render=True)
     assert len(fast) == len(stock)
     for (obs_s, rew_s, info_s), (obs_f, rew_f, info_f) in zip(stock, fast, strict=True):
         np.testing.assert_allclose(obs_f["grid"], obs_s["grid"], atol=1e-6)
         np.testing.assert_allclose(obs_f["ego"], obs_s["ego"], atol=1e-6)
         assert rew_f == pytest.approx(rew_s, abs=1e-6)
-        for key in ("collisions", "chain_collisions", "lane_changed", "lane"):
+        for key in ("collisions", "chain_collisions", "lane_changed", "lane", "rule_vetoed"):
             assert info_f[key] == info_s[key]
         assert info_f["distance_m"] == pytest.approx(info_s["distance_m"], abs=1e-6)
     assert frame is not None and frame.ndim == 3
     assert len(env.road.vehicles) == env.traffic.count + 1
+    if density == 50.0:  # crowded: the cores meet collisions and vehicles that find no room
+        assert fast[-1][2]["episode_collisions"] > 0
+        assert env.traffic.count < env.traffic.params.vehicles_count
