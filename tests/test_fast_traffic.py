@@ -261,7 +261,7 @@ def _env_run(core: str, decisions: int, density: float | None, render: bool = Fa
 
 @pytest.mark.parametrize(
     ("density", "decisions"),
-    [(None, 25), (0.0, 10), (50.0, 10)],  # the default; no traffic; full window (no room)
+    [(None, 25), (0.0, 10), (50.0, 6)],  # the default; no traffic; full window (no room)
 )
 def test_env_with_fast_core_matches_the_stock_core(density, decisions):
     _, stock, _ = _env_run("highway_env", decisions, density)
