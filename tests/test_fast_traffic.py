@@ -86,7 +86,7 @@ def test_decisions_match_idm_vehicle_act_on_random_scenes():
     changes = aborts = clipped = mid_change = 0
     for seed in range(150):
         road, ego, vehicles = random_scene(seed)
-        fast = FastTraffic(road, PARAMS, np.random.default_rng(0))
+        fast = FastTraffic(make_road(), PARAMS, np.random.default_rng(0))  # its own road
         fast.load_vehicles(ego, vehicles)
         before = [v.target_lane_index[2] for v in vehicles]
         acceleration, steering = fast.decide()

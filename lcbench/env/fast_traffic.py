@@ -11,13 +11,16 @@ straight multi-lane road:
   change, the ACC_MAX clip;
 - `Vehicle.step`: the kinematic bicycle model, the MAX_SPEED clip, collision impacts, the
   closest-lane update; `IDMVehicle.step`'s timer;
-- `Road.step`'s collisions: the same circle pre-check (pairs in list order) and separating-axis
-  test, with highway-env's own `are_polygons_intersecting` deciding every pair with the ego.
+- `Road.step`'s collisions: the same circle pre-check on pairs in list order, then an exact
+  cheap exclusion, then highway-env's own `are_polygons_intersecting` for every pair near
+  contact, the ego's included, so no collision is missed or invented.
 
 Row 0 is the ego, whose state is copied from the ego `Vehicle` (the env drives it); rows 1.. are
 the traffic in the order `Road.vehicles` would hold them, so sequential rules (the abort rule,
 impacts, recycling) see the same order, and the same seed gives the same lap as the stock core
-up to float rounding.
+up to float rounding (the tests find them bitwise equal over hundreds of steps).
+
+`road.vehicles` holds only the ego while simulating; `sync_render` fills it for drawing.
 """
 
 from __future__ import annotations
@@ -74,7 +77,6 @@ class FastTraffic(TrafficCore):
         self.max_steering = float(idm.MAX_STEERING_ANGLE)
         self._missing = 0
         self._next_uid = 1
-        self._snap: TrafficSnapshot | None = None
         self._render: dict[int, IDMVehicle] = {}
         self._pairs: dict[int, tuple] = {}
         self._traffic_rows_cache = np.zeros(0, dtype=np.int64)
@@ -139,7 +141,6 @@ class FastTraffic(TrafficCore):
 
     def _changed(self) -> None:
         """Refresh what is derived from the rows after a spawn or a removal."""
-        self._snap = None
         self._lists = None
         self._delta_cache = None
         self._any_pending = bool(self.pending.any())
@@ -194,6 +195,7 @@ class FastTraffic(TrafficCore):
 
     def _start(self, ego: Vehicle) -> None:
         self.ego = ego
+        self.road.vehicles = [ego]
         self._resize(0)
         self._render = {}
         ego_row = {"x": [0.0], "y": [0.0], "h": [0.0], "v": [0.0], "tv": [0.0], "timer": [0.0]}
@@ -262,7 +264,6 @@ class FastTraffic(TrafficCore):
         self._integrate(acceleration, steering, dt)
         ego.step(dt)
         self._set_ego_row()
-        self._snap = None
         self._lists = None
         crashed = self._collide(dt)
         return self._resolve(crashed)
@@ -690,16 +691,14 @@ class FastTraffic(TrafficCore):
 
     # ------------------------------------------------------------------ views
     def snapshot(self) -> TrafficSnapshot:
-        if self._snap is None:
-            y = self.y[1:].copy()
-            self._snap = TrafficSnapshot(
-                x=self.x[1:].copy(),
-                y=y,
-                speed=self.v[1:].copy(),
-                lane=lane_of(y, self.params.lane_width, self.params.lanes_count),
-                length=self.length[1:].copy(),
-            )
-        return self._snap
+        y = self.y[1:].copy()
+        return TrafficSnapshot(
+            x=self.x[1:].copy(),
+            y=y,
+            speed=self.v[1:].copy(),
+            lane=lane_of(y, self.params.lane_width, self.params.lanes_count),
+            length=self.length[1:].copy(),
+        )
 
     def leader(self, x: float, lane: int) -> tuple[float, float] | None:
         """As HighwayEnvTraffic.leader (the first of equals in list order), in plain Python."""
