@@ -165,13 +165,16 @@ FAIRNESS_NOTES = (
     "- against lcbench: its window keeps every vehicle within [-150, 350] m of the ego for the"
     " whole lap, so all of them interact (more neighbours, MOBIL gains and collision"
     " candidates per car) while highway-v0 places its vehicles in a column ahead of the ego"
-    " and never refills them; lcbench also recycles vehicles and checks the rule filter.",
+    " and never refills them; lcbench also recycles the vehicles that leave its window.",
     "- against lcbench: a decision lasts at least 1 s and until the ego is settled in its lane"
     " (lane changes make it longer), highway-v0's exactly 1 s (15 steps); steps/s compares"
     " the simulation per step.",
     "- against highway-v0: its default Kinematics observation builds pandas frames every"
     " decision (its observe share is printed); the paper's grid needs only numpy.",
-    "- both: the stock ego and traffic are the same highway-env classes, same 15 Hz.",
+    "- against highway-v0: its IDLE ego crashes now and then and the episode restarts; resets"
+    " are not timed, but a fresh column of traffic is again spread ahead of the ego.",
+    "- both: traffic is highway-env's IDM/MOBIL with its parameters at 15 Hz; the stock core"
+    " and highway-v0 step it with the same Road code, so their difference is the scene.",
 )
 
 

@@ -5,18 +5,23 @@ default density with the fast traffic core, the same with the stock (highway-env
 stock highway-v0 with the same lanes, vehicle count and simulation frequency; then the ratios
 and where the comparison is unfair. Everything it measures is `lcbench.bench`.
 
-    python -m pipelines.bench                       # full laps (the stock lap takes ~1 min)
+    python -m pipelines.bench                                  # full laps (~1 min in all)
     python -m pipelines.bench stock_decisions=60 highway_decisions=100   # quicker
+
+Overrides are Hydra's, checked against `BenchConfig`; the bench writes no files.
 """
 
 from __future__ import annotations
 
 import platform
+import sys
 from dataclasses import dataclass, field
 
-import hydra
+from hydra import compose, initialize
 from hydra.core.config_store import ConfigStore
+from hydra.errors import HydraException
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from lcbench import bench
 
@@ -24,7 +29,9 @@ from lcbench import bench
 @dataclass
 class BenchConfig:
     seed: int = 0
-    env: dict = field(default_factory=dict)  # LaneChange-v0 config overrides
+    env: dict = field(
+        default_factory=dict
+    )  # LaneChange-v0 config overrides, e.g. env.traffic_density=20
     fast_decisions: int | None = None  # None: a full lap
     stock_decisions: int | None = None  # None: a full lap
     highway_decisions: int = 300
@@ -34,23 +41,32 @@ class BenchConfig:
 ConfigStore.instance().store(name="bench_schema", node=BenchConfig)
 
 
-def _print(lines: list[str]) -> None:
-    print("\n".join(lines), flush=True)
+def load_config(overrides: list[str]) -> BenchConfig:
+    with initialize(version_base="1.3", config_path=None):
+        cfg = compose(config_name="bench_schema", overrides=overrides)
+    return OmegaConf.to_object(cfg)
 
 
-@hydra.main(version_base="1.3", config_path=None, config_name="bench_schema")
-def main(cfg) -> None:
-    c: BenchConfig = OmegaConf.to_object(cfg)
+def run(c: BenchConfig, out=print) -> None:
+    """Measure and print, each part as soon as it is measured."""
     env = dict(c.env)
-    print(f"lcbench bench on {platform.machine()}, Python {platform.python_version()}, one core")
+    out(f"lcbench bench on {platform.machine()}, Python {platform.python_version()}, one process")
     fast = bench.lap_throughput("fast", c.seed, env, c.fast_decisions, c.p_change)
-    _print(bench.format_result(fast))
+    out("\n".join(bench.format_result(fast)))
     stock = bench.lap_throughput("highway_env", c.seed, env, c.stock_decisions, c.p_change)
-    _print(bench.format_result(stock))
-    count = bench.vehicles_count(env)
-    highway = bench.highway_v0_throughput(count, c.highway_decisions, c.seed)
-    _print(bench.format_result(highway))
-    _print(bench.format_comparison(fast, stock, highway))
+    out("\n".join(bench.format_result(stock)))
+    highway = bench.highway_v0_throughput(bench.vehicles_count(env), c.highway_decisions, c.seed)
+    out("\n".join(bench.format_result(highway)))
+    out("\n".join(bench.format_comparison(fast, stock, highway)))
+
+
+def main(argv: list[str] | None = None) -> None:
+    try:
+        config = load_config(sys.argv[1:] if argv is None else argv)
+    except (HydraException, OmegaConfBaseException, ValueError) as error:
+        print(f"bench: bad override: {str(error).splitlines()[0]}", file=sys.stderr)
+        sys.exit(2)
+    run(config, out=lambda text: print(text, flush=True))
 
 
 if __name__ == "__main__":

@@ -279,3 +279,15 @@ def test_env_with_fast_core_matches_the_stock_core(density, decisions):
     if density == 50.0:  # crowded: the cores meet collisions and vehicles that find no room
         assert fast[-1][2]["episode_collisions"] > 0
         assert env.traffic.count < env.traffic.params.vehicles_count
+
+
+def test_bench_runs_and_prints_every_section():
+    from pipelines.bench import load_config, run
+
+    config = load_config(["fast_decisions=3", "stock_decisions=2", "highway_decisions=2"])
+    lines: list[str] = []
+    run(config, out=lines.append)
+    text = "\n".join(lines)
+    for part in ("traffic_core=fast", "traffic_core=highway_env", "highway-v0", "decisions/s"):
+        assert part in text
+    assert "Fast core over highway-v0" in text and "unfair" in text
