@@ -140,3 +140,10 @@ def test_episode_seeds_are_distinct_and_disjoint_between_stages():
     test = {episode_seed(s, "test", e) for s in range(5) for e in range(200)}
     assert len(train) == 1000 and len(test) == 1000
     assert not train & test
+
+
+def test_unfolded_convolutions_equal_torch_convolutions():
+    net = LaneChangeQNet()
+    grid = torch.rand(16, 45, 3) * 2 - 1
+    torch.testing.assert_close(net._convolutions(grid), net.conv(grid[:, None]))
+    torch.testing.assert_close(net._convolutions(grid[:1]), net.conv(grid[:1, None]))

@@ -79,13 +79,20 @@ def train_stage(
         run.log_config(cfg)
 
     def on_checkpoint(state: dict, new_records: list[dict]) -> None:
-        run.save_checkpoint(state, state["q_network"])
-        run.log_episodes(new_records, "train", TRAIN_KEYS)
+        try:
+            run.save_checkpoint(state, state["q_network"])
+            run.log_episodes(new_records, "train", TRAIN_KEYS)
+        except Exception as exc:
+            raise tracking.TrackingError(
+                f"lost the tracking store after episode {state['episode']} ({_first_line(exc)});"
+                f" run {run.run_id} keeps its last stored checkpoint: rerun the same command to"
+                " resume"
+            ) from exc
 
     try:
         _, records, timing = train_dqn(cfg, on_checkpoint, resume=checkpoint, progress=progress)
     except BaseException as exc:
-        run.finish("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
+        _close(run, exc)
         raise
     timing["tracking_seconds"] = run.seconds
     timing["share_tracking"] = run.seconds / timing["seconds"] if timing.get("seconds") else 0.0
@@ -143,10 +150,23 @@ def evaluate_stage(
         if cfg["test"]["video"]:
             _log_video(cfg, run, make_policy)
     except BaseException as exc:
-        run.finish("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
+        _close(run, exc)
         raise
     run.finish()
     return StageResult(run.run_id, "finished", records, summary)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _close(run: tracking.Run, exc: BaseException) -> None:
+    """Mark a run that stops on an error, if the store still answers (the error matters more)."""
+    try:
+        run.finish("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
+    except Exception:
+        pass
 
 
 def _log_video(cfg: dict, run: tracking.Run, make_policy) -> None:
