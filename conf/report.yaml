@@ -1,6 +1,6 @@
 # The report stage (python -m pipelines.report). Schema: lcbench.report.build.ReportConfig,
 # so a misspelt key fails with one line before MLflow is touched.
-# Override on the command line, e.g. `python -m pipelines.report experiment=smoke
+# Override on the command line, e.g. `python -m pipelines.report experiment_name=smoke
 # out_dir=/tmp/report gif.enabled=false`.
 defaults:
   - report_schema
@@ -8,7 +8,7 @@ defaults:
   - override hydra/job_logging: stdout
 
 tracking_uri: null            # null: MLFLOW_TRACKING_URI, else sqlite:///<repo>/mlflow.db
-experiment: null              # shorthand: experiment=smoke sets both experiments below
+experiment_name: null         # shorthand: experiment_name=smoke sets both experiments below
 mlflow_experiments: null      # MLflow experiment names to read; null: all of them
 paper_experiment: paper_table # lcbench.experiment tag of the paper table's runs
 paper_reward: paper

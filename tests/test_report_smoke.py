@@ -56,7 +56,7 @@ def test_report_from_smoke_pipeline(tmp_path):
     proc = _run(
         [
             "pipelines.report",
-            "experiment=smoke",
+            "experiment_name=smoke",
             f"out_dir={out}",
             "gif.seconds=5",
             "bootstrap.n_resamples=500",

@@ -57,8 +57,9 @@ class ReportConfig:
 
     tracking_uri: str | None = None
     out_dir: str = str(REPO_ROOT / "reports")
-    # Shorthand: experiment=smoke reads both tables from the smoke sweep.
-    experiment: str | None = None
+    # Shorthand, named as in the train config: experiment_name=smoke reads both tables from
+    # the smoke sweep (`experiment` itself is a config group of conf/, so Hydra reserves it).
+    experiment_name: str | None = None
     mlflow_experiments: list[str] | None = None
     paper_experiment: str = "paper_table"
     paper_reward: str = "paper"
@@ -287,8 +288,9 @@ def _log_report_run(cfg: ReportConfig, uri: str, out_dir: Path, files: dict[str,
 
 def build_report(cfg: ReportConfig) -> ReportResult:
     """Read MLflow, write every report file under cfg.out_dir, log them to a report run."""
-    if cfg.experiment:
-        cfg = replace(cfg, paper_experiment=cfg.experiment, ablation_experiment=cfg.experiment)
+    if cfg.experiment_name:
+        name = cfg.experiment_name
+        cfg = replace(cfg, paper_experiment=name, ablation_experiment=name)
     out = Path(cfg.out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     files = {k: out / v for k, v in FILES.items()}
