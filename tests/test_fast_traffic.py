@@ -264,7 +264,7 @@ def _env_run(core: str, decisions: int, density: float | None, render: bool = Fa
     [(None, 25), (0.0, 10), (50.0, 6)],  # the default; no traffic; full window (no room)
 )
 def test_env_with_fast_core_matches_the_stock_core(density, decisions):
-    _, stock, _ = _env_run("highway_env", decisions, density)
+    _, stock, stock_frame = _env_run("highway_env", decisions, density, render=True)
     env, fast, frame = _env_run("fast", decisions, density, render=True)
     assert len(fast) == len(stock)
     for (obs_s, rew_s, info_s), (obs_f, rew_f, info_f) in zip(stock, fast, strict=True):
@@ -274,7 +274,9 @@ def test_env_with_fast_core_matches_the_stock_core(density, decisions):
         for key in ("collisions", "chain_collisions", "lane_changed", "lane", "rule_vetoed"):
             assert info_f[key] == info_s[key]
         assert info_f["distance_m"] == pytest.approx(info_s["distance_m"], abs=1e-6)
-    assert frame is not None and frame.ndim == 3
+    # Rendering draws every vehicle where the simulation has it: the same picture, pixel for pixel.
+    assert frame.ndim == 3
+    np.testing.assert_array_equal(frame, stock_frame)
     assert len(env.road.vehicles) == env.traffic.count + 1
     if density == 50.0:  # crowded: the cores meet collisions and vehicles that find no room
         assert fast[-1][2]["episode_collisions"] > 0

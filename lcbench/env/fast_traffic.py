@@ -711,7 +711,11 @@ class FastTraffic(TrafficCore):
         return best
 
     def sync_render(self) -> None:
-        """Put one highway-env IDMVehicle per row on the road, where the arrays have it."""
+        """Put one highway-env IDMVehicle per row on the road, where the arrays have it.
+
+        The objects persist per vehicle between renders (only drawn, never stepped), so a
+        render costs a few attribute writes per vehicle.
+        """
         vehicles: list[Vehicle] = [self.ego]
         alive = {}
         for row in range(1, len(self.x)):
@@ -734,6 +738,8 @@ class FastTraffic(TrafficCore):
             vehicle.lane = self.lanes[lane_index[2]]
             vehicle.target_lane_index = (*self.segment, int(self.tlane[row]))
             vehicle.timer = float(self.timer[row])
+            if self.road.record_history:  # show_trajectories: one trail point per render
+                vehicle.history.appendleft(Vehicle.create_from(vehicle))
             alive[uid] = vehicle
             vehicles.append(vehicle)
         self._render = alive
