@@ -125,7 +125,12 @@ def store(tmp_path_factory):
             client,
             exp_id,
             _tags("rules_only", "paper", "on", s, "test", "paper_table"),
-            _test_metrics("rules_only", s),
+            {
+                **_test_metrics("rules_only", s),
+                # Summaries as the test stage logs them: right for seeds 0 and 1, wrong for 2.
+                "test/safety_rate": [1.0 if s < 2 else 0.5],
+                "test/mean_lane_changes": [5.0],
+            },
         )
     # Unfinished runs must not count.
     bad = {"test/avg_speed_mph": [99.0] * N_TEST, "test/lane_changes": [999.0] * N_TEST}
@@ -283,6 +288,7 @@ def test_html_is_self_contained(report):
     # The fixture has no checkpoint, so the clip must say it is the fallback.
     assert "FALLBACK" in page and "FALLBACK" in report.gif_note
     assert "older duplicate run" in page
+    assert page.count("summaries disagree") == 1 and "test/safety_rate=0.5 vs 1" in page
 
 
 def test_report_run_logged_to_mlflow(report, store):

@@ -302,6 +302,12 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     pstats = _stats(data, experiment=cfg.paper_experiment, reward=cfg.paper_reward)
     ptable = paper_table(pstats, boot, methods=cfg.methods)
     comparison = compare_rule_dqn(pstats, boot)
+    for rec in pstats[pstats["summary_mismatch"].astype(bool)].to_dict("records"):
+        data.notes.append(
+            f"Test run {rec['run_id']} ({rec['method']}, seed {rec['seed']}): its logged "
+            f"summaries disagree with its episodes ({rec['summary_mismatch']}); the table uses "
+            "the episodes."
+        )
     files["paper_md"].write_text(_paper_markdown(cfg, ptable, comparison, pstats))
     ptable.to_csv(files["paper_csv"], index=False)
     pstats.sort_values(["method", "seed"]).to_csv(files["paper_seeds_csv"], index=False)

@@ -104,8 +104,30 @@ def per_run_stats(data: RunData, runs: pd.DataFrame) -> pd.DataFrame:
             coll.sum() / total_km * 100.0 if coll.notna().any() and total_km > 0 else float("nan")
         )
         row["chain_collisions"] = chain.mean() if chain.notna().any() else float("nan")
+        row["summary_mismatch"] = _mismatch(run, row)
         rows.append(row)
-    return pd.DataFrame(rows, columns=cols)
+    return pd.DataFrame(rows, columns=[*cols, "summary_mismatch"])
+
+
+# Summary metric the test stage logged -> the same number recomputed from its episodes.
+_SUMMARY_OF = {
+    "test/safety_rate": "safety_rate",
+    "test/mean_avg_speed_mph": "avg_speed_mph",
+    "test/mean_lane_changes": "lane_changes",
+}
+
+
+def _mismatch(run: dict, row: dict) -> str:
+    """Summaries that disagree with the episode history (e.g. an episode logged twice)."""
+    bad = []
+    for key, col in _SUMMARY_OF.items():
+        logged = _summary(run, key)
+        if not math.isnan(logged) and not math.isclose(
+            logged, row[col], rel_tol=1e-6, abs_tol=1e-9
+        ):
+            bad.append(f"{key}={logged:g} vs {row[col]:g} from episodes")
+
+    return "; ".join(bad)
 
 
 def _summary(run: dict, key: str) -> float:
