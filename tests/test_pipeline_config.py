@@ -19,6 +19,8 @@ from lcbench.env.config import DEFAULTS
 from pipelines._common import CONF_DIR, to_container
 
 REPO = Path(__file__).resolve().parents[1]
+# conf/hydra/launcher/*.yaml share their names with the launcher plugins' schemas, on purpose
+pytestmark = pytest.mark.filterwarnings("ignore:.*is validated against ConfigStore schema")
 
 
 def _compose(*overrides: str) -> dict:
@@ -114,6 +116,7 @@ def _cli(*args: str, env: dict | None = None, timeout: float = 120):
     )
 
 
+@pytest.mark.slow  # a process per case
 @pytest.mark.parametrize(
     "args,needle",
     [
@@ -133,6 +136,7 @@ def test_cli_bad_input_is_one_line_and_nonzero(args, needle, tmp_path):
     assert not db.exists()  # failed before touching the store, let alone simulating
 
 
+@pytest.mark.slow
 def test_cli_unreachable_tracking_server(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -143,6 +147,7 @@ def test_cli_unreachable_tracking_server(tmp_path):
     assert len(lines) == 1 and "is not reachable" in lines[0], proc.stderr
 
 
+@pytest.mark.slow
 def test_evaluate_without_a_train_run_fails_cleanly(tmp_path):
     db = tmp_path / "mlflow.db"
     proc = subprocess.run(

@@ -11,8 +11,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
+
+from lcbench.agents import load_greedy_policy
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -83,6 +86,9 @@ def test_smoke_sweep_logs_every_contract_metric(tmp_path):
         artifacts = {a.path for a in client.list_artifacts(train.info.run_id)}
         assert {"config.yaml", "checkpoints", "model"} <= artifacts
         assert by[(method, "test")].data.tags["lcbench.train_run_id"] == train.info.run_id
+        policy = load_greedy_policy(train.info.run_id, uri)  # what other stages use
+        obs = {"grid": np.ones((45, 3), np.float32), "ego": np.array([0.5, 1, 1], np.float32)}
+        assert policy(obs) in (0, 1, 2)
     for method in METHODS:
         test = by[(method, "test")]
         for key in TEST_METRICS:

@@ -177,14 +177,13 @@ def train_dqn(
         set_rng_state(resume["rng"])
     agent.explore.eps.fill_(agent.epsilon(episode))
     bar = tqdm(total=episodes, initial=episode, desc="train", disable=not progress, leave=False)
-    episode_return, losses, pending = 0.0, [], []
+    losses, pending = [], []
     sim_before = seeded.sim_seconds
     t_frame = time.perf_counter()
     for td in collector:
         t_got = time.perf_counter()
         timing.collector += t_got - t_frame
         agent.decisions += 1
-        episode_return += float(td["next", "reward"])
         agent.memory.add(td)
         if agent.memory.ready():
             losses.append(agent.update())
@@ -196,7 +195,7 @@ def train_dqn(
             record = {
                 "episode": episode,
                 **episode_metrics(td["next", "episode_stats"]),
-                "return": episode_return,
+                "return": float(td["next", "episode_reward"]),
                 "epsilon": agent.epsilon(episode),
                 "updates": agent.updates,
                 "loss": float(np.mean(losses)) if losses else None,
@@ -204,7 +203,7 @@ def train_dqn(
             records.append(record)
             pending.append(record)
             episode += 1
-            episode_return, losses = 0.0, []
+            losses = []
             agent.explore.eps.fill_(agent.epsilon(episode))
             bar.update(1)
             bar.set_postfix(

@@ -13,7 +13,7 @@ import gymnasium as gym
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import GymWrapper
+from torchrl.envs import GymWrapper, RewardSum, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 import lcbench  # noqa: F401  (registers lcbench/LaneChange-v0)
@@ -96,10 +96,12 @@ class EpisodeInfoReader(BaseInfoDictReader):
 
 
 def make_torchrl_env(env_cfg: dict, run_seed: int, stage: str, first_episode: int = 0):
-    """TorchRL's GymWrapper around the seeded env; returns (torchrl_env, seeded_gym_env)."""
+    """TorchRL's GymWrapper around the seeded env, with the episode return summed by
+    `RewardSum` (key `episode_reward`); returns (torchrl_env, seeded_gym_env)."""
     seeded = make_gym_env(env_cfg, run_seed, stage)
-    env = GymWrapper(seeded, device="cpu", categorical_action_encoding=True)
-    env.set_info_dict_reader(EpisodeInfoReader())
+    base = GymWrapper(seeded, device="cpu", categorical_action_encoding=True)
+    base.set_info_dict_reader(EpisodeInfoReader())
+    env = TransformedEnv(base, RewardSum())
     seeded.next_episode = first_episode  # wrapping may have reset once; start counting here
     return env, seeded
 
