@@ -44,6 +44,8 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class GifConfig:
+    """The test-lap clip: which method's lap, how long, at which frame rate."""
+
     enabled: bool = True
     seconds: float = 30.0
     method: str = "rule_dqn"
@@ -78,6 +80,8 @@ class ReportConfig:
 
 @dataclass
 class ReportResult:
+    """Everything the stage wrote and computed, for callers and tests."""
+
     out_dir: Path
     files: dict[str, Path]
     paper: pd.DataFrame

@@ -64,6 +64,8 @@ NO_RUNS = "no runs"
 
 @dataclass
 class BootstrapConfig:
+    """Interval settings; the fixed seed makes two reports of one store identical."""
+
     confidence: float = 0.95
     n_resamples: int = 10_000
     seed: int = 0
@@ -126,7 +128,6 @@ def _mismatch(run: dict, row: dict) -> str:
             logged, row[col], rel_tol=1e-6, abs_tol=1e-9
         ):
             bad.append(f"{key}={logged:g} vs {row[col]:g} from episodes")
-
     return "; ".join(bad)
 
 
