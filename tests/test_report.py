@@ -447,3 +447,18 @@ def test_cli_fails_in_one_line_for_an_unreachable_server(tmp_path):
     proc = _cli(f"out_dir={tmp_path / 'out'}", f"tracking_uri=http://127.0.0.1:{port}")
     assert proc.returncode == 1
     assert "is not reachable" in proc.stderr.strip().splitlines()[-1]
+
+
+def test_report_is_deterministic(store, report, tmp_path):
+    """Same store, same config: byte-identical tables (seeded bootstrap, report runs ignored)."""
+    cfg = ReportConfig(
+        tracking_uri=store,
+        out_dir=str(tmp_path),
+        progress=False,
+        log_to_mlflow=False,
+        bootstrap=BootstrapConfig(n_resamples=2000, seed=0),
+        gif=GifConfig(enabled=False),
+    )
+    again = build_report(cfg)
+    for rel in ("paper_table.csv", "paper_table.md", "paper_table.tex", "ablation_table.csv"):
+        assert (again.out_dir / rel).read_bytes() == (report.out_dir / rel).read_bytes(), rel
