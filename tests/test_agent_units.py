@@ -147,3 +147,25 @@ def test_unfolded_convolutions_equal_torch_convolutions():
     grid = torch.rand(16, 45, 3) * 2 - 1
     torch.testing.assert_close(net._convolutions(grid), net.conv(grid[:, None]))
     torch.testing.assert_close(net._convolutions(grid[:1]), net.conv(grid[:1, None]))
+
+
+def test_updates_train_the_acting_network_and_copy_the_target_every_10():
+    from omegaconf import OmegaConf
+
+    from lcbench.agents.dqn import DQNAgent
+    from lcbench.config import Config
+
+    agent = DQNAgent(OmegaConf.to_container(OmegaConf.structured(Config))["agent"])
+    for i in range(40):
+        agent.memory.add(_transition(i, action=i % 3))
+    online = agent.actor.module[0].module.head[4].weight
+    target_key = "target_value_network_params.module.0.module.head.4.weight"
+    start = online.detach().clone()
+    for _ in range(9):
+        agent.update()
+    assert not torch.equal(online, start)  # the collector's policy is the trained network
+    assert torch.equal(agent.loss.state_dict()[target_key], start)
+    agent.update()  # the 10th update copies
+    assert torch.equal(agent.loss.state_dict()[target_key], online.detach())
+    agent.update()
+    assert not torch.equal(agent.loss.state_dict()[target_key], online.detach())
