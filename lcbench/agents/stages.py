@@ -96,6 +96,9 @@ def train_stage(
         raise
     timing["tracking_seconds"] = run.seconds
     timing["share_tracking"] = run.seconds / timing["seconds"] if timing.get("seconds") else 0.0
+    if timing.get("decisions"):  # throughput of this session (step = its first episode)
+        first = checkpoint["episode"] if checkpoint else 0
+        run.log_summary({f"perf/{k}": v for k, v in timing.items()}, step=first)
     run.finish()
     return StageResult(run.run_id, "finished", records, timing=timing)
 

@@ -279,9 +279,9 @@ class Run:
         if batch:
             self._call(self.client.log_batch, self.run_id, metrics=batch)
 
-    def log_summary(self, values: dict[str, float]) -> None:
+    def log_summary(self, values: dict[str, float], step: int = 0) -> None:
         now = int(time.time() * 1000)
-        metrics = [Metric(k, float(v), now, 0) for k, v in values.items()]
+        metrics = [Metric(k, float(v), now, step) for k, v in values.items()]
         self._call(self.client.log_batch, self.run_id, metrics=metrics)
 
     def logged_steps(self, key: str) -> set[int]:
