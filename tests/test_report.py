@@ -288,6 +288,8 @@ def test_html_is_self_contained(report):
     # The fixture has no checkpoint, so the clip must say it is the fallback.
     assert "FALLBACK" in page and "FALLBACK" in report.gif_note
     assert "older duplicate run" in page
+    # Train lane changes 60-ep+s (dqn), 50-ep+s (rule_dqn) over episodes 0..9, seeds 0..2.
+    assert "DQN 56.5 / 31.0; Rule-based DQN 46.5 / 9.0; Rules only n/a / 5.0" in page
     assert page.count("summaries disagree") == 1 and "test/safety_rate=0.5 vs 1" in page
 
 

@@ -228,6 +228,15 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
         "Lane changes per episode in the first training episodes and in the test episodes, "
         "as in the report's figure (the report: training mean 64.1, test about 10)."
     )
+    s.text(
+        figures.lane_change_means(
+            data,
+            experiment=cfg.paper_experiment,
+            reward=cfg.paper_reward,
+            n_train=cfg.train_episodes_in_figure,
+            methods=cfg.methods,
+        )
+    )
     s.image(files["lane_changes_png"], "Lane changes per episode, training vs test")
     sections.append(s)
     s = Section("Training curves")

@@ -151,6 +151,30 @@ def lane_changes_train_test(
     return _save(fig, path)
 
 
+def lane_change_means(
+    data: RunData, *, experiment, reward="paper", n_train: int = 10, methods=METHODS
+) -> str:
+    """One sentence with the numbers behind the figure, next to the report's 64.1 and ~10."""
+    parts = []
+    for method in methods:
+        vals = []
+        for stage, first in (("train", n_train), ("test", None)):
+            runs = data.select(stage, experiment=experiment, reward=reward, method=method)
+            mat = seed_matrix(data, runs, "lane_changes", first)
+            vals.append(float(np.nanmean(mat)) if mat.size and np.isfinite(mat).any() else None)
+        if vals == [None, None]:
+            continue
+        tr, te = (f"{v:.1f}" if v is not None else "n/a" for v in vals)
+        parts.append(f"{METHOD_LABELS.get(method, method)} {tr} / {te}")
+    if not parts:
+        return "No lane-change data to average."
+    return (
+        f"Mean lane changes per episode, first {n_train} training episodes / test episodes, "
+        f"over seeds: {'; '.join(parts)} (the report: {REPORT_TRAIN_MEAN} / about "
+        f"{REPORT_TEST_MEAN:g}, rule-based DQN, one seed)."
+    )
+
+
 TRAIN_PANELS = (
     ("lane_changes", "lane changes per episode"),
     ("avg_speed_mph", "average speed (MPH)"),
