@@ -290,7 +290,7 @@ class FastTraffic(TrafficCore):
         rear = np.where(slanes[rpos] == qlane, srows[rpos], -1)
         return front, rear
 
-    def _idm(self, e: np.ndarray, f: np.ndarray, delta, k: dict) -> np.ndarray:
+    def _idm(self, e, f, delta, k: dict, none_behind: bool = True) -> np.ndarray:
         """IDMVehicle.acceleration of rows e behind rows f (-1: none).
 
         delta is the exponent of the vehicle doing the computing, one per evaluation, or None
@@ -305,7 +305,8 @@ class FastTraffic(TrafficCore):
         dv = (k["vx"][e] - k["vx"][f]) * k["c"][e] + (k["vy"][e] - k["vy"][f]) * k["s"][e]
         ratio = (self.d0 + ve * self.tau + ve * dv / self.sqrt_ab2) / gap
         acc = free - np.where(f < 0, 0.0, self.comfort_acc * (ratio * ratio))
-        acc[e < 0] = 0.0
+        if none_behind:
+            acc[e < 0] = 0.0
         return acc
 
     def decide(self) -> tuple[np.ndarray, np.ndarray]:
@@ -328,8 +329,8 @@ class FastTraffic(TrafficCore):
         traffic = self._traffic_index(n)
         t_lane, t_tlane = lane[1:], tlane[1:]
         moving = t_lane != t_tlane
-        changing = np.flatnonzero(moving) + 1
-        firing = np.flatnonzero(~moving & (self.timer[1:] > self.change_delay)) + 1
+        changing = moving.nonzero()[0] + 1
+        firing = (~moving & (self.timer[1:] > self.change_delay)).nonzero()[0] + 1
         nf, nc = len(firing), len(changing)
         polite = self.politeness != 0 and nf > 0
 
@@ -360,7 +361,7 @@ class FastTraffic(TrafficCore):
         else:
             e, f = traffic, own_front
             delta = None if uniform is not None else self.delta[traffic]
-        acc = self._idm(e, f, delta, k)
+        acc = self._idm(e, f, delta, k, none_behind=nf > 0)  # only side lanes lack a rear
         a_own = acc[: n - 1]
         new_tlane = tlane
         changers = []
@@ -371,13 +372,14 @@ class FastTraffic(TrafficCore):
 
         # Acceleration: own lane, and the min with the target lane while changing.
         final = a_own
-        if nf or nc:
-            in_change = new_tlane[1:] != t_lane
-            target_a = np.full(n - 1, np.inf)
-            target_a[changing - 1] = acc[n - 1 : n - 1 + nc]
-            for row, value in changers:
-                target_a[row - 1] = value
-            final = np.where(in_change, np.minimum(final, target_a), final)
+        if nc:  # still changing (not aborted): the min with the target lane's
+            still = (new_tlane[changing] != lane[changing]).nonzero()[0]
+            if len(still):
+                rows = changing[still] - 1
+                final[rows] = np.minimum(final[rows], acc[n - 1 : n - 1 + nc][still])
+        for row, value in changers:  # new changers: the min with the new leader's
+            if value < final[row - 1]:
+                final[row - 1] = value
         self.tlane = new_tlane
         final = _clip(final, -self.acc_max, self.acc_max)
         return final, self._steering(new_tlane)
@@ -506,7 +508,7 @@ class FastTraffic(TrafficCore):
         self.x[1:] += v * np.cos(course) * dt
         self.y[1:] += v * np.sin(course) * dt
         if self._any_pending:
-            hit = np.flatnonzero(self.pending)
+            hit = self.pending.nonzero()[0]
             self.x[hit] += self.ix[hit]
             self.y[hit] += self.iy[hit]
         self.h[1:] += v * np.sin(beta) / self._half_length[1:] * dt
@@ -547,7 +549,7 @@ class FastTraffic(TrafficCore):
         `are_polygons_intersecting`, so its verdict and impact are exactly highway-env's.
         Traffic with a pending impact crashed while stepping.
         """
-        crashed = np.flatnonzero(self.pending).tolist() if self._any_pending else []
+        crashed = self.pending.nonzero()[0].tolist() if self._any_pending else []
         if self._any_pending:
             self.pending[:] = False
             self._any_pending = False
@@ -557,7 +559,7 @@ class FastTraffic(TrafficCore):
         i, j, il, jl = self._pair_index(n)
         x = self.x
         reach = self._max_diag + float(np.abs(self.v).max()) * dt
-        near = np.flatnonzero(np.abs(x[j] - x[i]) <= reach).tolist()
+        near = (np.abs(x[j] - x[i]) <= reach).nonzero()[0].tolist()
         if not near:
             return crashed
         xs, ys, hs, vs, _ = self._row_lists()
