@@ -226,7 +226,7 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
     s = Section("Frequency of lane changes")
     s.text(
         "Lane changes per episode in the first training episodes and in the test episodes, "
-        "as in the report's figure (the report: training mean 64.1, test about 10)."
+        "as in the report's figure."
     )
     s.text(
         figures.lane_change_means(

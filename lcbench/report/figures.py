@@ -169,7 +169,8 @@ def lane_change_means(
     if not parts:
         return "No lane-change data to average."
     return (
-        f"Mean lane changes per episode, first {n_train} training episodes / test episodes, "
+        f"Mean lane changes per episode, first (up to) {n_train} training episodes / test "
+        "episodes, "
         f"over seeds: {'; '.join(parts)} (the report: {REPORT_TRAIN_MEAN} / about "
         f"{REPORT_TEST_MEAN:g}, rule-based DQN, one seed)."
     )
