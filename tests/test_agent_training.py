@@ -117,3 +117,12 @@ def test_baselines_drive_a_lap(name):
     assert set(actions) <= {0, 1, 2}
     if name == "keep_lane":
         assert info["episode_lane_changes"] == 0
+
+
+def test_one_uniform_buffer_trains_too():
+    cfg = _cfg(episodes=2)
+    cfg["agent"]["two_memories"] = False
+    agent, records, _, _ = _train(cfg)
+    assert list(agent.memory.buffers) == ["all"]
+    assert len(agent.memory) == sum(r["decisions"] for r in records)
+    assert agent.updates == sum(r["decisions"] for r in records) - 15  # from the 16th decision

@@ -40,18 +40,20 @@ class Memory:
     def __init__(self, size: int, batch_size: int, two: bool = True) -> None:
         self.two = two
         self.batch_size = batch_size
-        per = batch_size // 2 if two else batch_size
-        self.buffers = {"lane_change": _buffer(size, per)}
         if two:
-            self.buffers["keep_lane"] = _buffer(size, per)
+            per = batch_size // 2
+            self.buffers = {"lane_change": _buffer(size, per), "keep_lane": _buffer(size, per)}
+        else:
+            self.buffers = {"all": _buffer(size, batch_size)}
 
     def add(self, transition: TensorDictBase) -> None:
         """Store one transition (batch size [1]) from the collector."""
         td = transition.select(*TRANSITION_KEYS)
-        if self.two and int(td["action"].reshape(-1)[0]) == 0:
-            self.buffers["keep_lane"].extend(td)
+        if not self.two:
+            name = "all"
         else:
-            self.buffers["lane_change"].extend(td)
+            name = "keep_lane" if int(td["action"].reshape(-1)[0]) == 0 else "lane_change"
+        self.buffers[name].extend(td)
 
     def ready(self) -> bool:
         """True once every memory holds at least its share of a batch."""
