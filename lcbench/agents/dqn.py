@@ -115,6 +115,7 @@ class Timing:
     update: float = 0.0
     checkpoint: float = 0.0  # building the checkpoint and the caller's saving and logging
     total: float = 0.0
+    cpu: float = 0.0  # process CPU time: steadier than wall time on a shared machine
     decisions: int = 0
     updates: int = 0
 
@@ -125,7 +126,9 @@ class Timing:
             "decisions": self.decisions,
             "updates": self.updates,
             "seconds": self.total,
+            "cpu_seconds": self.cpu,
             "decisions_per_s": self.decisions / self.total if self.total else 0.0,
+            "decisions_per_cpu_s": self.decisions / self.cpu if self.cpu else 0.0,
             "update_ms": 1e3 * self.update / self.updates if self.updates else 0.0,
             **{f"share_{p}": getattr(self, p) / self.total for p in parts if self.total},
             "share_other": other / self.total if self.total else 0.0,
@@ -162,7 +165,7 @@ def train_dqn(
     if episode >= episodes:
         return agent, records, timing.as_dict()
 
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     decisions_before, updates_before = agent.decisions, agent.updates
     env, seeded = make_torchrl_env(cfg["env"], cfg["seed"], "train", first_episode=episode)
     collector = Collector(
@@ -222,6 +225,7 @@ def train_dqn(
     collector.shutdown()
     bar.close()
     timing.total = time.perf_counter() - t_start
+    timing.cpu = time.process_time() - cpu_start
     timing.simulation = seeded.sim_seconds - sim_before
     timing.collector -= timing.simulation
     timing.decisions = agent.decisions - decisions_before
