@@ -206,9 +206,11 @@ def format_comparison(fast: Throughput, stock: Throughput, highway: Throughput) 
                 f" {fast.decisions / result.decisions_per_s:.2f} s by decisions/s"
             )
     for other, label in ((highway, "highway-v0"), (stock, "the stock core")):
+        cpu_ratio = (other.cpu_s / other.decisions) / (fast.cpu_s / fast.decisions)
         lines.append(
             f"Fast core over {label}: {fast.decisions_per_s / other.decisions_per_s:.1f}x"
             f" decisions/s, {fast.steps_per_s / other.steps_per_s:.1f}x sim steps/s"
+            f" (by CPU time per decision: {cpu_ratio:.1f}x)"
         )
     lines.extend(FAIRNESS_NOTES)
     return lines
