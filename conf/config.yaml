@@ -33,6 +33,9 @@ tracking:
 hydra:
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [tracking.uri, progress, experiment]   # keep sweep subdir names short
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:
