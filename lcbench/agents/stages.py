@@ -10,6 +10,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
@@ -127,6 +128,7 @@ def evaluate_stage(
     progress: bool = True,
 ) -> StageResult:
     """Greedy test episodes of a trained run, or of a non-learning method, as one run."""
+    torch.set_num_threads(cfg["threads"])
     identity = _identity(cfg, "test")
     if train_run_id is not None:
         identity["lcbench.train_run_id"] = train_run_id
