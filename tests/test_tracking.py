@@ -140,3 +140,9 @@ def test_unreachable_server_fails_fast():
     with pytest.raises(tracking.TrackingError, match="not reachable"):
         tracking.connect(f"http://127.0.0.1:{port}")
     assert time.perf_counter() - t0 < 10
+
+
+@pytest.mark.parametrize("uri", ["foo://bar", "sqlite:////proc/no/such/dir/mlflow.db"])
+def test_unusable_store_is_a_tracking_error(uri):
+    with pytest.raises(tracking.TrackingError, match="is not usable"):
+        tracking.connect(uri)

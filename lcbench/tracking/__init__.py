@@ -89,14 +89,16 @@ def connect(uri: str) -> MlflowClient:
         except (urllib.error.URLError, OSError, ValueError) as exc:
             reason = getattr(exc, "reason", exc)
             raise TrackingError(f"tracking server {uri} is not reachable: {reason}") from None
-    elif uri.startswith("sqlite:///"):
-        Path(uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-    client = MlflowClient(tracking_uri=uri)
     try:
+        if uri.startswith("sqlite:///"):
+            Path(uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        client = MlflowClient(tracking_uri=uri)
         retry(client.search_experiments, max_results=1)
     except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise TrackingError(f"tracking store {uri} is not usable: {first}") from None
+        first = str(exc).strip().splitlines()[0].strip() if str(exc).strip() else ""
+        raise TrackingError(
+            f"tracking store {uri} is not usable: {first or type(exc).__name__}"
+        ) from None
     return client
 
 
