@@ -7,6 +7,8 @@ export SDL_VIDEODRIVER := dummy
 export MPLBACKEND := Agg
 
 .PHONY: help setup test test-fast lint format bench smoke reproduce ablation report ui server clean
+SMOKE := outputs/smoke
+PORT ?= 5000
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
@@ -36,6 +38,27 @@ format: setup  ## apply ruff's fixes and formatting
 
 bench: setup  ## environment (and training) throughput on this machine
 	$(PY) -m pipelines.bench
+
+reproduce: setup  ## the paper's table and the reward ablation, every seed, then the report (reports/)
+	$(PY) -m pipelines.reproduce
+
+ablation: setup  ## only the reward-function ablation sweep, then the report
+	$(PY) -m pipelines.reproduce experiments=[reward_ablation]
+
+smoke: setup  ## the same pipeline at toy scale into a fresh store under outputs/smoke (a few minutes)
+	rm -rf $(SMOKE)
+	MLFLOW_TRACKING_URI=sqlite:///$(CURDIR)/$(SMOKE)/mlflow.db $(PY) -m pipelines.reproduce \
+	  experiments=[smoke] 'report_overrides=["experiment_name=smoke","out_dir=$(SMOKE)/report"]'
+
+report: setup  ## regenerate reports/ from what MLflow holds
+	$(PY) -m pipelines.report
+
+ui: setup  ## MLflow dashboard for the project's store on http://127.0.0.1:$(PORT)
+	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port $(PORT)
+
+server: setup  ## a tracking server (SQLite + local artifacts) on 127.0.0.1:$(PORT) for MLFLOW_TRACKING_URI
+	$(BIN)/mlflow server --backend-store-uri sqlite:///$(CURDIR)/mlflow-server.db \
+	  --artifacts-destination $(CURDIR)/mlartifacts --host 127.0.0.1 --port $(PORT)
 
 clean:  ## remove caches (keeps .venv and mlflow.db)
 	rm -rf .pytest_cache .ruff_cache outputs multirun

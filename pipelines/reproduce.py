@@ -1,0 +1,113 @@
+"""`python -m pipelines.reproduce`: run the sweeps of every experiment, then the report.
+
+Each experiment is `python -m pipelines.train --multirun experiment=<name>` with the chosen
+launcher; the train pipeline skips points already FINISHED in MLflow and resumes interrupted
+ones, so repeating the command only does what is missing. The stages talk through MLflow only.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+
+from lcbench.report.build import ReportConfig
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENTS = sorted(p.stem for p in (REPO_ROOT / "conf" / "experiment").glob("*.yaml"))
+LAUNCHERS = sorted(p.stem for p in (REPO_ROOT / "conf" / "hydra" / "launcher").glob("*.yaml"))
+
+
+@dataclass
+class ReproduceConfig:
+    experiments: list[str] = field(default_factory=lambda: ["paper_table", "reward_ablation"])
+    jobs: int = 2
+    launcher: str = "joblib"
+    train_overrides: list[str] = field(default_factory=list)
+    report: bool = True
+    report_overrides: list[str] = field(default_factory=list)
+    timing_file: str | None = None
+
+
+ConfigStore.instance().store(name="reproduce_schema", node=ReproduceConfig)
+
+
+def check(cfg: ReproduceConfig) -> None:
+    """Refuse bad input with one line before any sweep starts."""
+    unknown = [name for name in cfg.experiments if name not in EXPERIMENTS]
+    if unknown or not cfg.experiments:
+        bad = unknown[0] if unknown else "(none)"
+        raise SystemExit(
+            f"lcbench-reproduce: error: experiments: unknown {bad!r}; "
+            f"allowed: {', '.join(EXPERIMENTS)}"
+        )
+    if cfg.launcher not in LAUNCHERS:
+        raise SystemExit(
+            f"lcbench-reproduce: error: launcher: unknown {cfg.launcher!r}; "
+            f"allowed: {', '.join(LAUNCHERS)}"
+        )
+    if cfg.jobs < 1:
+        raise SystemExit(f"lcbench-reproduce: error: jobs: must be >= 1, got {cfg.jobs}")
+
+
+def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
+    command = [sys.executable, "-m", "pipelines.train", "--multirun", f"experiment={experiment}"]
+    command.append(f"hydra/launcher={cfg.launcher}")
+    if cfg.launcher == "joblib":
+        command.append(f"hydra.launcher.n_jobs={cfg.jobs}")
+    return command + list(cfg.train_overrides)
+
+
+def run_stage(name: str, command: list[str]) -> tuple[int, float]:
+    print(f"\n=== {name}: {' '.join(command[1:])}", flush=True)
+    start = time.perf_counter()
+    code = subprocess.call(command, cwd=REPO_ROOT)
+    seconds = time.perf_counter() - start
+    print(f"=== {name}: exit {code} after {seconds / 60:.1f} min", flush=True)
+    return code, seconds
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="reproduce")
+def main(raw) -> None:
+    cfg: ReproduceConfig = OmegaConf.to_object(raw)
+    check(cfg)
+    timings: dict[str, dict] = {}
+    failed = []
+    total_start = time.perf_counter()
+    for experiment in cfg.experiments:
+        code, seconds = run_stage(f"sweep {experiment}", sweep_command(cfg, experiment))
+        timings[experiment] = {"exit": code, "wall_s": round(seconds, 1)}
+        if code != 0:
+            failed.append(experiment)
+    if cfg.report:
+        command = [sys.executable, "-m", "pipelines.report", *cfg.report_overrides]
+        code, seconds = run_stage("report", command)
+        timings["report"] = {"exit": code, "wall_s": round(seconds, 1)}
+        if code != 0:
+            failed.append("report")
+    timings["total"] = {"wall_s": round(time.perf_counter() - total_start, 1)}
+    out_dir = Path(ReportConfig().out_dir)
+    for override in cfg.report_overrides:
+        if override.startswith("out_dir="):
+            out_dir = Path(override.split("=", 1)[1])
+    timing_file = Path(cfg.timing_file) if cfg.timing_file else out_dir / "reproduce_timing.json"
+    timing_file.parent.mkdir(parents=True, exist_ok=True)
+    timing_file.write_text(json.dumps(timings, indent=2) + "\n")
+    print(f"\nwall time: {timings['total']['wall_s'] / 60:.1f} min ({timing_file})")
+    for stage, info in timings.items():
+        if stage != "total":
+            print(f"  {stage:<16} {info['wall_s'] / 60:6.1f} min  exit {info['exit']}")
+    if failed:
+        print(f"lcbench-reproduce: failed stages: {', '.join(failed)}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
