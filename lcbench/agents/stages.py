@@ -6,6 +6,7 @@ it made: a finished one is skipped, an unfinished training run resumes from its 
 
 from __future__ import annotations
 
+import logging
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,7 @@ TRAIN_KEYS = (
     "updates",
     "loss",
 )
+log = logging.getLogger(__name__)
 SENTINEL = "train/decisions"  # every episode logs it, in the same call as its other metrics
 VIDEO_METHODS = ("dqn", "rule_dqn", "keep_lane")  # policies that need only the observation
 
@@ -74,6 +76,8 @@ def train_stage(
             logged = run.logged_steps(SENTINEL)
             missing = [r for r in checkpoint["records"] if r["episode"] not in logged]
             run.log_episodes(missing, "train", TRAIN_KEYS)
+        start = checkpoint["episode"] if checkpoint else 0
+        log.info("resuming train run %s at episode %d", run.run_id, start)
     else:
         tags = tracking.run_tags(cfg, labels, "train")
         run = tracking.start_run(client, experiment_id, tracking.run_name(labels, "train"), tags)
