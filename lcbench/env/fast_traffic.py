@@ -20,7 +20,9 @@ the traffic in the order `Road.vehicles` would hold them, so sequential rules (t
 impacts, recycling) see the same order, and the same seed gives the same lap as the stock core
 up to float rounding (the tests find them bitwise equal over hundreds of steps).
 
-`road.vehicles` holds only the ego while simulating; `sync_render` fills it for drawing.
+`road.vehicles` holds only the ego while simulating; `sync_render` fills it for drawing. The
+road must be one straight segment of parallel lanes along +x, long enough that vehicles stay on
+it (highway-env's on-lane test also bounds x; the env's road exceeds the lap plus the window).
 """
 
 from __future__ import annotations
@@ -39,8 +41,6 @@ from lcbench.env.traffic import StepEvents, TrafficCore, TrafficParams, TrafficS
 
 _FIELDS = ("x", "y", "h", "v", "tv", "delta", "timer", "ix", "iy", "length", "width", "diag")
 _INT_FIELDS = ("lane", "tlane", "uid")
-_LANE_KEY_SPAN = 1.0e6
-"""Lane offset of the sort key lane * span + x; larger than any x on the road."""
 _PAD = np.array([-2, -2])
 
 
@@ -108,6 +108,8 @@ class FastTraffic(TrafficCore):
         self.x0 = float(lanes[0].start[0])
         self.lane_length = float(lanes[0].length)
         self.lane_heading = float(lanes[0].heading)
+        # Neighbour sort key lane * span + x: the span exceeds any x a vehicle can have.
+        self._key_span = 4.0 * (abs(self.x0) + self.lane_length) + 1.0e4
         limits = [lane.speed_limit for lane in lanes]
         self.speed_limit = np.array([np.inf if s is None else s for s in limits], dtype=float)
         self._lane_y_list = self.lane_y.tolist()
@@ -279,11 +281,11 @@ class FastTraffic(TrafficCore):
         """
         x = self.x
         rows, lanes = np.nonzero(np.abs(self.y[:, None] - self.lane_y) <= self.band_half)
-        keys = lanes * _LANE_KEY_SPAN + x[rows]
+        keys = lanes * self._key_span + x[rows]
         order = keys.argsort(kind="stable")
         srows = np.concatenate((rows[order], _PAD))
         slanes = np.concatenate((lanes[order], _PAD))
-        pos = keys[order].searchsorted(qlane * _LANE_KEY_SPAN + x[qrow])
+        pos = keys[order].searchsorted(qlane * self._key_span + x[qrow])
         fpos = pos + (srows[pos] == qrow)
         front = np.where(slanes[fpos] == qlane, srows[fpos], -1)
         rpos = pos - 1
