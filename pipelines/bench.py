@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 from hydra import compose, initialize
 from hydra.core.config_store import ConfigStore
+from hydra.core.global_hydra import GlobalHydra
 from hydra.errors import HydraException
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -42,6 +43,8 @@ ConfigStore.instance().store(name="bench_schema", node=BenchConfig)
 
 
 def load_config(overrides: list[str]) -> BenchConfig:
+    if GlobalHydra.instance().is_initialized():  # e.g. left so by another entry point in-process
+        GlobalHydra.instance().clear()
     with initialize(version_base="1.3", config_path=None):
         cfg = compose(config_name="bench_schema", overrides=overrides)
     return OmegaConf.to_object(cfg)
