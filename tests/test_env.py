@@ -295,3 +295,12 @@ def test_bad_config_fails_at_construction_with_one_line(config, key):
         gym.make(ENV_ID, config=config)
     message = str(error.value)
     assert key in message and "\n" not in message
+
+
+def test_trajectory_history_rendering_works(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    env = LaneChangeEnv(config={**SHORT, "show_trajectories": True}, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(0)
+    assert env.render().std() > 0
+    env.close()

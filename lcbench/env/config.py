@@ -24,7 +24,7 @@ DEFAULTS: dict = {
     "traffic_density": 10.0,
     "traffic_window_m": [-150.0, 350.0],
     "traffic_speed_range": [13.0, 21.0],
-    "traffic_core": "highway_env",
+    "traffic_core": "fast",
     "ego_initial_speed": 5.0,
     "ego_target_speed_mph": 49.5,
     "speed_limit_mph": 50.0,

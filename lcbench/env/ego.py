@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
 
 MPH = 0.44704
 """Metres per second in one mile per hour."""
@@ -44,6 +45,11 @@ class EgoVehicle(ControlledVehicle):
         self.lanes_count = lanes_count
         self.leader = leader
         self.dt = dt
+
+    @classmethod
+    def create_from(cls, vehicle) -> Vehicle:
+        """A plain kinematic copy (highway-env's trajectory history uses it)."""
+        return Vehicle.create_from(vehicle)
 
     def band(self) -> int:
         """The lane band that holds the ego's centre (0 = leftmost)."""
