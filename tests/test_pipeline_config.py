@@ -20,7 +20,7 @@ from pipelines._common import CONF_DIR, to_container
 
 REPO = Path(__file__).resolve().parents[1]
 # conf/hydra/launcher/*.yaml share their names with the launcher plugins' schemas, on purpose
-pytestmark = pytest.mark.filterwarnings("ignore:.*is validated against ConfigStore schema")
+pytestmark = pytest.mark.filterwarnings("ignore:(?s).*is validated against ConfigStore schema")
 
 
 def _compose(*overrides: str) -> dict:
