@@ -209,10 +209,11 @@ def train_dqn(
             losses = []
             agent.explore.eps.fill_(agent.epsilon(episode))
             bar.update(1)
+            recent = records[-10:]
             bar.set_postfix(
                 eps=f"{record['epsilon']:.3f}",
-                speed=f"{record['avg_speed_mph']:.1f}",
-                lane_changes=int(record["lane_changes"]),
+                speed_mph_last10=f"{np.mean([r['avg_speed_mph'] for r in recent]):.1f}",
+                lane_changes_last10=f"{np.mean([r['lane_changes'] for r in recent]):.1f}",
             )
             if episode % cfg["train"]["checkpoint_every"] == 0 or episode == episodes:
                 t_ck = time.perf_counter()
