@@ -170,7 +170,8 @@ def validate(cfg: dict[str, Any]) -> None:
     try:
         validate_env(merged(ENV_DEFAULTS, cfg["env"]))
     except ValueError as exc:
-        raise ConfigError(f"env.{exc}") from None
+        message = str(exc)
+        raise ConfigError(message if message.startswith("env") else f"env.{message}") from None
 
 
 def _get(cfg: dict[str, Any], dotted: str) -> Any:
