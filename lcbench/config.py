@@ -60,7 +60,7 @@ class EnvConfig:
     ego_acceleration: float = _env_default("ego_acceleration")
     ego_follow_distance_m: float = _env_default("ego_follow_distance_m")
     reward: str = _env_default("reward")
-    reward_overrides: dict[str, float] = _env_default("reward_overrides")
+    reward_overrides: dict[str, Any] = _env_default("reward_overrides")  # numbers and flags
     rules: RulesConfig = field(default_factory=RulesConfig)
     collision_terminates: bool = _env_default("collision_terminates")
     chain_window_s: float = _env_default("chain_window_s")
