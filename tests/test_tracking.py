@@ -75,6 +75,7 @@ def test_run_logs_batched_episodes_params_and_finds_itself(store):
     tags = tracking.run_tags(cfg, tracking.run_labels(cfg), "train")
     run = tracking.start_run(client, exp_id, "r", tags)
     run.log_config(cfg)
+    run.log_config(cfg)  # a resumed run may log its (identical) config again
     records = [{"episode": e, "a": e * 1.5, "b": float("nan")} for e in range(700)]
     run.log_episodes(records, "train", ["a", "b"])  # 700 metrics: needs no split, NaN skipped
     run.log_episodes([{"episode": 700 + e, "a": 1.0, "b": 2.0} for e in range(600)], "train", "ab")
