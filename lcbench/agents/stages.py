@@ -76,6 +76,7 @@ def train_stage(
             logged = run.logged_steps(SENTINEL)
             missing = [r for r in checkpoint["records"] if r["episode"] not in logged]
             run.log_episodes(missing, "train", TRAIN_KEYS)
+            run.save_q_network(checkpoint["q_network"])  # in case the kill cut its upload short
         else:  # killed before its first checkpoint, maybe even before its params were in
             run.log_config(cfg)
         start = checkpoint["episode"] if checkpoint else 0

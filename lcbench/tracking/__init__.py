@@ -294,19 +294,18 @@ class Run:
         other intact; the greedy Q-network goes alongside for the test stage."""
         slot = CHECKPOINT_SLOTS[self._checkpoints % 2]
         self._checkpoints += 1
+        self._save(checkpoint, slot)
+        if q_network is not None:
+            self.save_q_network(q_network)
+
+    def save_q_network(self, q_network: dict) -> None:
+        self._save(q_network, Q_NETWORK_ARTIFACT)
+
+    def _save(self, obj: dict, artifact: str) -> None:
         with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / Path(slot).name
-            torch.save(checkpoint, path)
-            self._call(self.client.log_artifact, self.run_id, str(path), str(Path(slot).parent))
-            if q_network is not None:
-                qpath = Path(tmp) / Path(Q_NETWORK_ARTIFACT).name
-                torch.save(q_network, qpath)
-                self._call(
-                    self.client.log_artifact,
-                    self.run_id,
-                    str(qpath),
-                    str(Path(Q_NETWORK_ARTIFACT).parent),
-                )
+            path = Path(tmp) / Path(artifact).name
+            torch.save(obj, path)
+            self._call(self.client.log_artifact, self.run_id, str(path), str(Path(artifact).parent))
 
     def load_checkpoint(self) -> dict | None:
         """The newest checkpoint that loads, or None when the run has none yet."""
