@@ -169,3 +169,44 @@ def test_updates_train_the_acting_network_and_copy_the_target_every_10():
     assert torch.equal(agent.loss.state_dict()[target_key], online.detach())
     agent.update()
     assert not torch.equal(agent.loss.state_dict()[target_key], online.detach())
+
+
+def _grads_of(loss_module, loss) -> list[torch.Tensor]:
+    params = list(loss_module.parameters())
+    return list(torch.autograd.grad(loss, params))
+
+
+def test_lean_loss_is_bitwise_torchrls_dqn_loss_also_after_updates_and_a_reload():
+    from omegaconf import OmegaConf
+    from torchrl.objectives import DQNLoss
+
+    from lcbench.agents.dqn import DQNAgent
+    from lcbench.config import Config
+
+    agent_cfg = OmegaConf.to_container(OmegaConf.structured(Config))["agent"]
+    agent = DQNAgent(agent_cfg)
+    for i in range(40):
+        transition = _transition(i, action=i % 3)
+        transition["next", "terminated"][:] = i % 7 == 0  # some transitions end the bootstrap
+        transition["next", "grid"].mul_(2).sub_(1)
+        agent.memory.add(transition)
+
+    def check(a: DQNAgent) -> None:
+        batch = a.memory.sample()
+        lean = a.loss(batch.clone())["loss"]
+        stock = DQNLoss.forward(a.loss, batch.clone())["loss"]
+        assert torch.equal(lean, stock)
+        for g_lean, g_stock in zip(_grads_of(a.loss, lean), _grads_of(a.loss, stock), strict=True):
+            assert torch.equal(g_lean, g_stock)
+
+    check(agent)
+    for _ in range(15):  # past a hard target copy, so online and target differ and are copied
+        agent.update()
+    check(agent)
+    buffer = io.BytesIO()
+    torch.save(agent.state_dict(), buffer)
+    buffer.seek(0)
+    reloaded = DQNAgent(agent_cfg)
+    reloaded.load_state_dict(torch.load(buffer, weights_only=True))
+    check(reloaded)
+    assert len(list(reloaded.loss.parameters())) == 12  # the target copy is not trained

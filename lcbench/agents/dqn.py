@@ -19,11 +19,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import EGreedyModule
-from torchrl.objectives import DQNLoss, HardUpdate
+from torchrl.objectives import HardUpdate
 from tqdm import tqdm
 
 from lcbench.agents.envs import episode_metrics, make_torchrl_env
 from lcbench.agents.epsilon import make_schedule
+from lcbench.agents.loss import LeanDQNLoss
 from lcbench.agents.network import make_actor
 from lcbench.agents.replay import Memory
 
@@ -34,7 +35,7 @@ class DQNAgent:
     def __init__(self, agent_cfg: dict) -> None:
         self.cfg = agent_cfg
         self.actor = make_actor()
-        self.loss = DQNLoss(self.actor, delay_value=True, action_space="categorical")
+        self.loss = LeanDQNLoss(self.actor)  # DQNLoss, bitwise, without its TensorDict plumbing
         self.loss.make_value_estimator(gamma=agent_cfg["gamma"])
         self.target_updater = HardUpdate(
             self.loss, value_network_update_interval=agent_cfg["target_update_every"]
