@@ -112,11 +112,12 @@ class Timing:
     """Wall time by part of a training run, for `make bench`."""
 
     simulation: float = 0.0
-    collector: float = 0.0  # TorchRL plumbing and the policy's forward pass, simulation excluded
-    update: float = 0.0
+    collector: float = 0.0  # TorchRL plumbing (collector, policy, buffers), simulation excluded
+    update: float = 0.0  # sampling, loss, backward, Adam step, target copy
     checkpoint: float = 0.0  # building the checkpoint and the caller's saving and logging
     total: float = 0.0
     cpu: float = 0.0  # process CPU time: steadier than wall time on a shared machine
+    update_cpu: float = 0.0
     decisions: int = 0
     updates: int = 0
 
@@ -131,6 +132,7 @@ class Timing:
             "decisions_per_s": self.decisions / self.total if self.total else 0.0,
             "decisions_per_cpu_s": self.decisions / self.cpu if self.cpu else 0.0,
             "update_ms": 1e3 * self.update / self.updates if self.updates else 0.0,
+            "update_cpu_ms": 1e3 * self.update_cpu / self.updates if self.updates else 0.0,
             **{f"share_{p}": getattr(self, p) / self.total for p in parts if self.total},
             "share_other": other / self.total if self.total else 0.0,
         }
@@ -190,9 +192,11 @@ def train_dqn(
         agent.decisions += 1
         agent.memory.add(td)
         if agent.memory.ready():
+            t_update, cpu_update = time.perf_counter(), time.process_time()
             losses.append(agent.update())
-        t_updated = time.perf_counter()
-        timing.update += t_updated - t_got
+            timing.update += time.perf_counter() - t_update
+            timing.update_cpu += time.process_time() - cpu_update
+        timing.collector += time.perf_counter() - t_got  # the memory's TorchRL buffers
         agent.explore.eps.fill_(agent.epsilon(episode))
 
         if bool(td["next", "done"]):
@@ -229,7 +233,7 @@ def train_dqn(
     timing.total = time.perf_counter() - t_start
     timing.cpu = time.process_time() - cpu_start
     timing.simulation = seeded.sim_seconds - sim_before
-    timing.collector -= timing.simulation
+    timing.collector -= timing.simulation + timing.update
     timing.decisions = agent.decisions - decisions_before
     timing.updates = agent.updates - updates_before
     return agent, records, timing.as_dict()

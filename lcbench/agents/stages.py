@@ -97,11 +97,14 @@ def train_stage(
                 " resume"
             ) from exc
 
+    tracking_before = run.seconds
     try:
         _, records, timing = train_dqn(cfg, on_checkpoint, resume=checkpoint, progress=progress)
     except BaseException as exc:
         _close(run, exc)
         raise
+    # the store's share of train_dqn's checkpoint time (the rest is building and torch.save)
+    timing["tracking_seconds_in_checkpoints"] = run.seconds - tracking_before
     timing["tracking_seconds"] = run.seconds
     timing["share_tracking"] = run.seconds / timing["seconds"] if timing.get("seconds") else 0.0
     if timing.get("decisions"):  # throughput of this session (step = its first episode)
