@@ -214,3 +214,182 @@ def format_comparison(fast: Throughput, stock: Throughput, highway: Throughput) 
         )
     lines.extend(FAIRNESS_NOTES)
     return lines
+
+
+# ----------------------------------------------------------------------------- training
+PAPER_RUN_DECISIONS = (33_000, 35_000)  # 100 laps of ~330-350 decisions, one update each
+METRES_PER_DECISION = 6946.0 / 330.0  # the paper's lap over its decisions per lap
+PASSES_PER_UPDATE = 4  # online forward, target forward, backward (~2 passes)
+ISSUE_FLOP_BOUND_MS = 2.0  # issue 4's estimate for this CPU
+
+
+@dataclass
+class TrainingThroughput:
+    """A short DQN training stage (`train_stage`: TorchRL, MLflow) and where its time went.
+
+    `parts` are wall seconds of the whole stage by part; CPU figures are this process's CPU
+    time, the steadier measure while other work shares the machine.
+    """
+
+    decisions: int
+    updates: int
+    episodes: int
+    wall_s: float
+    cpu_s: float
+    update_ms: float
+    update_cpu_ms: float
+    rest_cpu_s_per_decision: float  # everything but the updates, per decision, inside train_dqn
+    parts: dict[str, float]
+    forward_flop: float  # one forward pass of the network at the training batch
+    batch_size: int
+    gemm_gflops: float  # this core's float32 matrix-product rate, measured beside the run
+    store_setup_s: float = 0.0  # creating the temp store's schema, before the stage: not counted
+
+    @property
+    def decisions_per_s(self) -> float:
+        return self.decisions / self.wall_s if self.wall_s > 0 else float("nan")
+
+    @property
+    def decisions_per_cpu_s(self) -> float:
+        return self.decisions / self.cpu_s if self.cpu_s > 0 else float("nan")
+
+    @property
+    def flop_bound_ms(self) -> float:
+        return 1e3 * PASSES_PER_UPDATE * self.forward_flop / (1e9 * self.gemm_gflops)
+
+    def projected_s(self, decisions: int, update_cpu_ms: float | None = None) -> float:
+        """CPU seconds of a run of `decisions` decisions with one update each, on one core."""
+        per_update = self.update_cpu_ms if update_cpu_ms is None else update_cpu_ms
+        return decisions * (self.rest_cpu_s_per_decision + 1e-3 * per_update)
+
+
+def forward_flop(batch: int) -> float:
+    """Multiply-adds x 2 of one forward pass of PAPER.md's network (valid convolutions)."""
+    from lcbench.agents.network import GRID_SHAPE, N_ACTIONS
+
+    rows, cols = GRID_SHAPE
+    conv1 = (rows - 3) * (cols - 1) * 64 * (1 * 4 * 2)
+    conv2 = (rows - 6) * (cols - 2) * 64 * (64 * 4 * 2)
+    conv3 = (rows - 6) * (cols - 2) * 3 * 64
+    flat = 3 * (rows - 6) * (cols - 2) + 3
+    head = flat * 256 + 256 * 64 + 64 * N_ACTIONS
+    return 2.0 * batch * (conv1 + conv2 + conv3 + head)
+
+
+def gemm_gflops(size: int = 512, seconds: float = 0.3) -> float:
+    """float32 matrix-product rate of this process (its torch threads), by CPU time."""
+    import torch
+
+    a, b = torch.rand(size, size), torch.rand(size, size)
+    a @ b
+    reps, start = 0, time.process_time()
+    while time.process_time() - start < seconds:
+        a @ b
+        reps += 1
+    return 2.0 * size**3 * reps / (time.process_time() - start) / 1e9
+
+
+def training_throughput(
+    decisions: int = 300,
+    seed: int = 0,
+    env: dict | None = None,
+    episodes: int = 2,
+    threads: int = 1,
+    store_dir: str | None = None,
+) -> TrainingThroughput:
+    """Train DQN (paper network and hyperparameters) for `episodes` laps of about
+    `decisions / episodes` decisions each, checkpointing after every lap, into a temp SQLite
+    MLflow store; the lap is shortened so that the run stays short, the density is the env's."""
+    import tempfile
+
+    import torch
+    from omegaconf import OmegaConf
+
+    from lcbench import tracking
+    from lcbench.agents.stages import train_stage
+    from lcbench.config import Config, validate
+
+    cfg = OmegaConf.to_container(OmegaConf.structured(Config))
+    cfg["env"].update(env or {})
+    cfg["env"]["lap_length_m"] = max(50.0, decisions / episodes * METRES_PER_DECISION)
+    cfg["train"].update(episodes=episodes, checkpoint_every=1, test_after=False)
+    cfg.update(seed=seed, threads=threads, progress=False)
+    cfg["tracking"]["experiment"] = "bench"
+    validate(cfg)
+    previous_threads = torch.get_num_threads()
+    with tempfile.TemporaryDirectory(dir=store_dir) as tmp:
+        uri = f"sqlite:///{tmp}/mlflow.db"
+        start = time.perf_counter()
+        client = tracking.connect(uri)  # a new store's schema: once per store, not per run
+        experiment_id = tracking.ensure_experiment(client, "bench", uri)
+        store_s = time.perf_counter() - start
+        labels = tracking.run_labels(cfg, env_name="bench")
+        start, start_cpu = time.perf_counter(), time.process_time()
+        result = train_stage(cfg, client, experiment_id, labels, progress=False)
+        wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    gflops = gemm_gflops()  # with the run's thread count, before restoring the caller's
+    torch.set_num_threads(previous_threads)
+    t = result.timing
+    seconds = t["seconds"]
+    in_checkpoints = t["tracking_seconds_in_checkpoints"]
+    parts = {
+        "simulation": t["share_simulation"] * seconds,
+        "TorchRL plumbing (collector, policy, buffers)": t["share_collector"] * seconds,
+        "gradient updates": t["share_update"] * seconds,
+        "checkpoints (build, torch.save)": t["share_checkpoint"] * seconds - in_checkpoints,
+        "MLflow (every store call)": t["tracking_seconds"],
+    }
+    parts["other (env, agent and run setup, bookkeeping)"] = wall - sum(parts.values())
+    update_cpu_s = t["update_cpu_ms"] * t["updates"] / 1e3
+    return TrainingThroughput(
+        decisions=t["decisions"],
+        updates=t["updates"],
+        episodes=episodes,
+        wall_s=wall,
+        cpu_s=cpu,
+        update_ms=t["update_ms"],
+        update_cpu_ms=t["update_cpu_ms"],
+        rest_cpu_s_per_decision=(t["cpu_seconds"] - update_cpu_s) / t["decisions"],
+        parts=parts,
+        forward_flop=forward_flop(cfg["agent"]["batch_size"]),
+        batch_size=cfg["agent"]["batch_size"],
+        gemm_gflops=gflops,
+        store_setup_s=store_s,
+    )
+
+
+def format_training(result: TrainingThroughput) -> list[str]:
+    """Rates, per-update cost, shares, the projected paper run and the FLOP bound."""
+    r = result
+    lines = [
+        f"DQN training (paper network and hyperparameters, TorchRL, MLflow on SQLite),"
+        f" {r.episodes} short laps:",
+        f"  {r.decisions} decisions, {r.updates} updates in {r.wall_s:.2f} s wall"
+        f" ({r.cpu_s:.2f} s CPU): {r.decisions_per_s:.1f} decisions/s wall,"
+        f" {r.decisions_per_cpu_s:.1f} decisions per CPU-second (the train stage;"
+        f" creating the store's schema before it took {r.store_setup_s:.1f} s)",
+        f"  per update (batch {r.batch_size}): {r.update_cpu_ms:.2f} ms CPU"
+        f" ({r.update_ms:.2f} ms wall)",
+        "  share of wall time:",
+    ]
+    for name, seconds in r.parts.items():
+        lines.append(f"    {name}: {100 * seconds / r.wall_s:.1f}% ({seconds:.2f} s)")
+    lo, hi = PAPER_RUN_DECISIONS
+    lines += [
+        f"  projected 100-episode paper run ({lo:,}-{hi:,} decisions, one update each) on one"
+        f" core: {r.projected_s(lo) / 60:.1f}-{r.projected_s(hi) / 60:.1f} min"
+        f" (by CPU time: {1e3 * r.rest_cpu_s_per_decision:.2f} ms per decision besides its"
+        f" update + {r.update_cpu_ms:.2f} ms per update; the full memories' checkpoints,"
+        " ~45 MB every 5 episodes, come on top)",
+        f"  FLOP bound: {PASSES_PER_UPDATE} passes x {r.forward_flop / 1e6:.1f} MFLOP per"
+        f" forward at batch {r.batch_size} = {PASSES_PER_UPDATE * r.forward_flop / 1e6:.0f}"
+        f" MFLOP per update; at this core's measured matrix-product rate"
+        f" ({r.gemm_gflops:.0f} GFLOP/s) {r.flop_bound_ms:.2f} ms, issue 4's estimate"
+        f" ~{ISSUE_FLOP_BOUND_MS:.0f} ms; measured {r.update_cpu_ms:.2f} ms"
+        f" ({r.update_cpu_ms / r.flop_bound_ms:.1f}x the bound)",
+        f"  the paper run at the bound: {r.projected_s(lo, r.flop_bound_ms) / 60:.1f}-"
+        f"{r.projected_s(hi, r.flop_bound_ms) / 60:.1f} min; at issue 4's ~2 ms:"
+        f" {r.projected_s(lo, ISSUE_FLOP_BOUND_MS) / 60:.1f}-"
+        f"{r.projected_s(hi, ISSUE_FLOP_BOUND_MS) / 60:.1f} min",
+    ]
+    return lines

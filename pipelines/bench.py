@@ -1,14 +1,17 @@
-"""`python -m pipelines.bench` (`make bench`): environment throughput on this machine.
+"""`python -m pipelines.bench` (`make bench`): environment and training throughput here.
 
 Measured in one run, printed as each part finishes: a full lap of lcbench/LaneChange-v0 at the
 default density with the fast traffic core, the same with the stock (highway-env) core, and
 stock highway-v0 with the same lanes, vehicle count and simulation frequency; then the ratios
-and where the comparison is unfair. Everything it measures is `lcbench.bench`.
+and where the comparison is unfair; then a short DQN training stage (TorchRL, a temp SQLite
+MLflow store) with its rates, per-update cost, time shares and the projected 100-episode paper
+run. Everything it measures is `lcbench.bench`.
 
-    python -m pipelines.bench                                  # full laps (~1 min in all)
+    python -m pipelines.bench                                  # full laps (~1.5 min in all)
     python -m pipelines.bench stock_decisions=60 highway_decisions=100   # quicker
 
-Overrides are Hydra's, checked against `BenchConfig`; the bench writes no files.
+Overrides are Hydra's, checked against `BenchConfig`; the bench leaves no files (the training
+section's MLflow store lives in a temp dir).
 """
 
 from __future__ import annotations
@@ -37,6 +40,9 @@ class BenchConfig:
     stock_decisions: int | None = None  # None: a full lap
     highway_decisions: int = 300
     p_change: float = 0.2  # share of decisions that ask for a lane change
+    train_decisions: int = 300  # DQN training throughput: about this many decisions ...
+    train_episodes: int = 2  # ... over this many (shortened) laps, checkpointed after each
+    train_threads: int = 1  # torch threads of the training section
 
 
 ConfigStore.instance().store(name="bench_schema", node=BenchConfig)
@@ -61,6 +67,10 @@ def run(c: BenchConfig, out=print) -> None:
     highway = bench.highway_v0_throughput(bench.vehicles_count(env), c.highway_decisions, c.seed)
     out("\n".join(bench.format_result(highway)))
     out("\n".join(bench.format_comparison(fast, stock, highway)))
+    training = bench.training_throughput(
+        c.train_decisions, c.seed, env, c.train_episodes, c.train_threads
+    )
+    out("\n".join(bench.format_training(training)))
 
 
 def main(argv: list[str] | None = None) -> None:
