@@ -10,6 +10,7 @@ import hashlib
 import json
 import os
 import random
+import re
 import subprocess
 import tempfile
 import time
@@ -59,6 +60,31 @@ class TrackingError(RuntimeError):
     """The tracking store cannot be used; the message is one line."""
 
 
+class TrackingLost(TrackingError):
+    """The tracking server stopped answering after the run had started talking to it."""
+
+
+# What requests/urllib3 say, somewhere in MLflow's message, when a server cannot be reached.
+UNREACHABLE = (
+    "Connection refused",
+    "Connection reset",
+    "Connection aborted",
+    "RemoteDisconnected",
+    "timed out",
+    "Max retries exceeded",
+)
+
+
+def unreachable_reason(exc: BaseException) -> str | None:
+    """A short reason if `exc` says the tracking server could not be reached, else None."""
+    text = " ".join(str(e) for e in (exc, exc.__cause__, exc.__context__) if e is not None)
+    reason = next((needle for needle in UNREACHABLE if needle in text), None)
+    if reason is None:
+        return None
+    server = re.search(r"https?://[^/\s]+", text)
+    return f"{server.group(0)}: {reason}" if server else reason
+
+
 # ----------------------------------------------------------------------------- the store
 def resolve_tracking_uri(configured: str | None = None) -> str:
     """`tracking.uri` if given, else MLFLOW_TRACKING_URI, else `sqlite:///<project>/mlflow.db`."""
@@ -68,13 +94,18 @@ def resolve_tracking_uri(configured: str | None = None) -> str:
 
 
 def retry(fn: Callable[..., T], *args: Any, attempts: int = 8, **kwargs: Any) -> T:
-    """Call fn, retrying with jittered exponential backoff while SQLite says it is locked."""
+    """Call fn, retrying with jittered exponential backoff while SQLite says it is locked
+    (MLflow's own 20 s busy timeout comes first). A server that does not answer, once MLflow's
+    HTTP retries (MLFLOW_HTTP_REQUEST_MAX_RETRIES, ...) are spent, is a one-line TrackingLost."""
     for attempt in range(attempts):
         try:
             return fn(*args, **kwargs)
         except Exception as exc:  # MlflowException or the SQLAlchemy error under it
             locked = "database is locked" in str(exc) or "database is busy" in str(exc)
             if not locked or attempt == attempts - 1:
+                reason = None if locked else unreachable_reason(exc)
+                if reason is not None:
+                    raise TrackingLost(f"tracking server stopped answering ({reason})") from exc
                 raise
             time.sleep(min(5.0, 0.1 * 2**attempt) * (0.5 + random.random()))
     raise AssertionError("unreachable")
@@ -315,7 +346,9 @@ class Run:
                 try:
                     local = self._call(self.client.download_artifacts, self.run_id, slot, tmp)
                     state = torch.load(local, weights_only=True)
-                except Exception:  # missing or truncated by a kill: use the other slot
+                except TrackingLost:  # not "no checkpoint": starting over would log twice
+                    raise
+                except Exception:  # missing, truncated by a kill, or not weights only
                     continue
                 if best is None or state["episode"] > best[1]["episode"]:
                     best = (i, state)
@@ -347,4 +380,11 @@ def load_q_network(client: MlflowClient, run_id: str) -> dict:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             msg = f"run {run_id} has no checkpoint {Q_NETWORK_ARTIFACT}: {first}"
             raise TrackingError(msg) from None
-        return torch.load(local, weights_only=True)
+        try:
+            return torch.load(local, weights_only=True)
+        except Exception as exc:  # pickle.UnpicklingError for anything but tensors and plain data
+            msg = (
+                f"run {run_id}: {Q_NETWORK_ARTIFACT} does not load as weights only"
+                f" ({type(exc).__name__}); refusing to run code from an artifact"
+            )
+            raise TrackingError(msg) from None
