@@ -8,17 +8,20 @@ other points still run.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import re
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.core.utils import JobReturn, JobStatus
 from hydra.errors import HydraException
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
@@ -32,6 +35,7 @@ from lcbench.config import ConfigError, validate
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 log = logging.getLogger("lcbench")
 EXIT_BAD_INPUT = 2
+STATUS_FILE = ".lcbench_status.json"  # in each sweep job's output dir, read by sweep_summary
 # conf/hydra/launcher/*.yaml are complete launcher configs that share their names with the
 # plugins' schemas (DESIGN.md fixes the names); Hydra still validates them against the schemas.
 warnings.filterwarnings("ignore", message="(?s).*is validated against ConfigStore schema")
@@ -110,11 +114,15 @@ def run_job(task: Callable[[dict, dict], object], cfg: DictConfig) -> object:
         choices = HydraConfig.get().runtime.choices if HydraConfig.initialized() else {}
         return task(container, dict(choices))
     except (ConfigError, tracking.TrackingError, BadInput, OmegaConfBaseException) as exc:
+        message = one_line(exc)
+        if isinstance(exc, tracking.TrackingLost) and "rerun" not in message:
+            message += "; what is stored is kept: rerun the same command once it answers"
         multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
         if multirun:
-            log.error("bad input: %s", one_line(exc))
-            raise BadInput(one_line(exc)) from None
-        fail(exc)
+            kind = "tracking" if isinstance(exc, tracking.TrackingError) else "bad input"
+            log.error("%s: %s", kind, message)
+            raise BadInput(f"{kind}: {message}") from None
+        fail(BadInput(message))
 
 
 def open_store(cfg: dict):
@@ -126,11 +134,82 @@ def open_store(cfg: dict):
 
 class PrepareTracking(Callback):
     """Before a sweep's jobs start, create the store's schema and the experiment once, so
-    parallel jobs do not race to create them."""
+    parallel jobs do not race to create them; after each job, record how it ended for
+    `sweep_summary` (Hydra stops at the first failed point and never calls on_multirun_end)."""
+
+    sweep_dir: Path | None = None  # set in the process that launches the sweep
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         uri = tracking.resolve_tracking_uri(config.tracking.uri)
         try:
-            tracking.prepare_store(uri, config.tracking.experiment)
+            experiment_id = tracking.prepare_store(uri, config.tracking.experiment)
         except tracking.TrackingError as exc:
             fail(exc)
+        log.info(
+            "tracking store ready before the jobs start: %s, experiment %r (id %s)",
+            uri,
+            config.tracking.experiment,
+            experiment_id,
+        )
+        sweep_dir = Path(config.hydra.sweep.dir).resolve()
+        for stale in sweep_dir.rglob(STATUS_FILE):  # a sweep repeated into the same directory
+            stale.unlink()
+        PrepareTracking.sweep_dir = sweep_dir
+
+    def on_job_end(self, config: DictConfig, job_return: JobReturn, **kwargs) -> None:
+        hydra_cfg = HydraConfig.get()
+        if hydra_cfg.mode != RunMode.MULTIRUN:
+            return
+        output_dir = Path(hydra_cfg.runtime.output_dir)
+        record = {
+            "num": hydra_cfg.job.num,
+            "point": hydra_cfg.job.override_dirname or "(no overrides)",
+            "status": job_return.status.name,
+            "log": str(output_dir / f"{hydra_cfg.job.name}.log"),
+        }
+        if job_return.status == JobStatus.FAILED:
+            exc = job_return._return_value  # the public getter re-raises it
+            record["error"] = one_line(exc) if isinstance(exc, BadInput) else repr(exc)[:400]
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / STATUS_FILE).write_text(json.dumps(record) + "\n")
+
+
+def sweep_summary(prog: str) -> int:
+    """Print which points of the sweep this process launched finished and which failed (with
+    the one-line reason and the point's log); the number failed, 0 when no sweep ran."""
+    sweep_dir = PrepareTracking.sweep_dir
+    if sweep_dir is None:
+        return 0
+    records = sorted(
+        (json.loads(p.read_text()) for p in sweep_dir.rglob(STATUS_FILE)),
+        key=lambda r: r["num"],
+    )
+    failed = [r for r in records if r["status"] != "COMPLETED"]
+    out = sys.stderr if failed else sys.stdout
+    told = (
+        f"{len(failed)} of {len(records)} points failed"
+        if failed
+        else f"all {len(records)} points finished"
+    )
+    print(f"{prog}: sweep {sweep_dir}: {told}", file=out)
+    for r in failed:
+        reason = r.get("error", r["status"])
+        print(f"  failed #{r['num']} {r['point']}: {reason} (log: {r['log']})", file=out)
+    out.flush()
+    return len(failed)
+
+
+@contextmanager
+def summarized_sweep(prog: str) -> Iterator[None]:
+    """Around a Hydra entry point: the sweep's summary at the end, and a non-zero exit if any
+    point failed (Hydra exits 1 already when it saw the failure; this also covers the rest)."""
+    try:
+        yield
+    except BaseException:
+        sweep_summary(prog)
+        raise
+    else:
+        if sweep_summary(prog):
+            sys.exit(1)
+    finally:
+        PrepareTracking.sweep_dir = None

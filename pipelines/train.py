@@ -17,7 +17,7 @@ import hydra
 from omegaconf import DictConfig
 
 from lcbench.agents.stages import evaluate_stage, train_stage
-from pipelines._common import open_store, precheck, run_job
+from pipelines._common import open_store, precheck, run_job, summarized_sweep
 
 log = logging.getLogger("lcbench")
 
@@ -54,7 +54,8 @@ def _hydra_main(cfg: DictConfig) -> dict:
 
 def main() -> None:
     precheck(sys.argv[1:], "config")
-    _hydra_main()
+    with summarized_sweep("lcbench-train"):
+        _hydra_main()
 
 
 if __name__ == "__main__":
