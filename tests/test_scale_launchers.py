@@ -1,0 +1,130 @@
+"""The Hydra launchers of conf/hydra/launcher/: joblib by default, submitit_local end to end,
+submitit_slurm's partition, time and CPUs per task reaching the sbatch script (no SLURM
+here), and a sweep with one invalid point."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+
+import pytest
+import submitit
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from mlflow.tracking import MlflowClient
+
+from pipelines._common import CONF_DIR, STATUS_FILE
+
+pytestmark = pytest.mark.filterwarnings("ignore:(?s).*is validated against ConfigStore schema")
+
+
+def _hydra_cfg(*overrides: str):
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides=list(overrides), return_hydra_config=True)
+
+
+def test_multirun_launches_with_joblib_one_job_per_core_by_default():
+    launcher = _hydra_cfg().hydra.launcher
+    assert launcher._target_.endswith("JoblibLauncher")
+    assert launcher.n_jobs in (-1, os.cpu_count())  # joblib's -1 is one job per core
+    assert launcher.prefer == "processes"
+
+
+def test_submitit_slurm_takes_partition_time_and_cpus_into_the_sbatch_script(tmp_path, monkeypatch):
+    cfg = _hydra_cfg(
+        "hydra/launcher=submitit_slurm",
+        "hydra.launcher.partition=cpu",
+        "hydra.launcher.timeout_min=45",
+        "hydra.launcher.cpus_per_task=4",
+        "hydra.launcher.mem_gb=8",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        "hydra.job.name=train",
+    )
+    assert cfg.hydra.launcher._target_.endswith("SlurmLauncher")
+    # No SLURM here: an `srun` on PATH satisfies submitit's check, and the submission is
+    # captured where the plugin would call sbatch, so the script is the plugin's own.
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "srun").write_text("#!/bin/sh\nexit 1\n")
+    (bin_dir / "srun").chmod(stat.S_IRWXU)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    captured = []
+    monkeypatch.setattr(
+        submitit.AutoExecutor, "map_array", lambda self, *a: captured.append(self) or []
+    )
+    launcher = instantiate(cfg.hydra.launcher)
+    launcher.setup(hydra_context=None, task_function=None, config=cfg)
+    assert launcher.launch([["method=dqn", "seed=0"], ["method=dqn", "seed=1"]], 0) == []
+    script = captured[0]._executor._make_submission_file_text("python -m pipelines.train", "0")
+    for line in (
+        "#SBATCH --partition=cpu",
+        "#SBATCH --time=45",
+        "#SBATCH --cpus-per-task=4",
+        "#SBATCH --mem=8GB",
+        "#SBATCH --job-name=train",
+    ):
+        assert line in script.splitlines(), line
+
+
+@pytest.mark.slow
+def test_submitit_local_sweep_end_to_end(run_pipeline, tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    proc = run_pipeline(
+        "pipelines.train",
+        "--multirun",
+        "hydra/launcher=submitit_local",
+        "method=keep_lane,rules_only",
+        "env=smoke",
+        "test.episodes=1",
+        "progress=false",
+        f"tracking.uri={uri}",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "all 2 points finished" in proc.stdout
+    assert list((tmp_path / "sweep" / ".submitit").iterdir())  # it went through submitit
+    client = MlflowClient(tracking_uri=uri)
+    runs = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
+    assert sorted(r.data.tags["lcbench.method"] for r in runs) == ["keep_lane", "rules_only"]
+    for run in runs:
+        assert run.info.status == "FINISHED"
+        assert len(client.get_metric_history(run.info.run_id, "test/avg_speed_mph")) == 1
+        assert "test/safety_rate" in run.data.metrics
+
+
+@pytest.mark.slow
+def test_a_sweep_with_one_invalid_point_fails_that_point_only(run_pipeline, tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    sweep = tmp_path / "sweep"
+    proc = run_pipeline(
+        "pipelines.train",
+        "--multirun",
+        "method=keep_lane",
+        "env=smoke",
+        "test.episodes=1",
+        "progress=false",
+        "agent.lr=0.00025,0",
+        f"tracking.uri={uri}",
+        f"hydra.sweep.dir={sweep}",
+    )
+    assert proc.returncode != 0
+    summary = proc.stderr[proc.stderr.index("lcbench-train: sweep") :].splitlines()
+    assert summary[0].endswith(": 1 of 2 points failed"), summary
+    assert summary[1].startswith("  failed #1 agent.lr=0,")
+    assert "bad input: agent.lr=0.0: must be positive" in summary[1]
+
+    status = {
+        json.loads(p.read_text())["num"]: json.loads(p.read_text())
+        for p in sweep.rglob(STATUS_FILE)
+    }
+    assert status[0]["status"] == "COMPLETED" and status[1]["status"] == "FAILED"
+    assert f"(log: {status[1]['log']})" in summary[1]
+    bad_log = open(status[1]["log"]).read()  # the point's own log says why
+    assert "bad input: agent.lr=0.0: must be positive" in bad_log
+    assert "must be positive" not in open(status[0]["log"]).read()
+
+    client = MlflowClient(tracking_uri=uri)
+    runs = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
+    assert len(runs) == 1 and runs[0].info.status == "FINISHED"  # the good point ran
+    assert runs[0].data.params["agent.lr"] == "0.00025"
