@@ -210,3 +210,16 @@ def test_lean_loss_is_bitwise_torchrls_dqn_loss_also_after_updates_and_a_reload(
     reloaded.load_state_dict(torch.load(buffer, weights_only=True))
     check(reloaded)
     assert len(list(reloaded.loss.parameters())) == 12  # the target copy is not trained
+
+
+def test_row_windows_backward_is_bitwise_autograds_unfold_backward():
+    from lcbench.agents.network import _RowWindows
+
+    h = torch.randn(16, 42, 2, 64, requires_grad=True)
+    grad = torch.randn(16, 39, 512)
+    plain = h.unfold(1, 4, 1).permute(0, 1, 3, 4, 2).reshape(16, 39, 512)
+    windows = _RowWindows.apply(h)
+    assert torch.equal(windows, plain)
+    (expected,) = torch.autograd.grad(plain, h, grad)
+    (got,) = torch.autograd.grad(windows, h, grad)
+    assert torch.equal(got, expected)
