@@ -8,6 +8,7 @@ checkpoint plus the episodes it covers to the caller every few episodes.
 
 from __future__ import annotations
 
+import ctypes
 import random
 import time
 from collections.abc import Callable
@@ -101,6 +102,25 @@ def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters, from glibc's malloc.h
+
+
+def retain_freed_memory() -> None:
+    """Ask glibc's malloc to keep freed memory instead of handing it back to the kernel.
+
+    An update allocates and frees tensors of a few hundred kB; with glibc's default
+    thresholds they come from fresh mmaps or a re-grown heap, ~150 page faults (~0.2-0.4 ms
+    of CPU) per update. Only where and how memory is obtained changes, not any arithmetic.
+    Does nothing on other C libraries.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's maximum on 64-bit
+        libc.mallopt(M_TRIM_THRESHOLD, 256 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -155,6 +175,7 @@ def train_dqn(
     produces exactly the episodes the uninterrupted run would have.
     """
     torch.set_num_threads(cfg["threads"])
+    retain_freed_memory()
     seed_everything(cfg["seed"])
     agent = DQNAgent(cfg["agent"])
     records: list[dict] = []
