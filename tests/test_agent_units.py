@@ -210,6 +210,9 @@ def test_lean_loss_is_bitwise_torchrls_dqn_loss_also_after_updates_and_a_reload(
     reloaded.load_state_dict(torch.load(buffer, weights_only=True))
     check(reloaded)
     assert len(list(reloaded.loss.parameters())) == 12  # the target copy is not trained
+    stock = DQNLoss(make_actor(), delay_value=True, action_space="categorical")
+    stock.make_value_estimator(gamma=agent_cfg["gamma"])
+    assert list(reloaded.loss.state_dict()) == list(stock.state_dict())  # checkpoints unchanged
 
 
 def test_row_windows_backward_is_bitwise_autograds_unfold_backward():

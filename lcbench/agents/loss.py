@@ -25,10 +25,12 @@ class LeanDQNLoss(DQNLoss):
 
     def __init__(self, actor, **kwargs) -> None:
         super().__init__(actor, delay_value=True, action_space="categorical", **kwargs)
-        self._online = actor.module[0].module
-        # A copy of the network whose weights are the target parameters' own tensors, kept out
-        # of the module tree so that neither `parameters()` nor `state_dict()` sees it.
-        object.__setattr__(self, "_target", _sharing(self._online, self._target_params()))
+        # The online network (the actor's, trained in place) and a copy whose weights are the
+        # target parameters' own tensors, both kept out of the module tree: `parameters()` and
+        # `state_dict()` stay DQNLoss's, so checkpoints of either class load into the other.
+        online = actor.module[0].module
+        object.__setattr__(self, "_online", online)
+        object.__setattr__(self, "_target", _sharing(online, self._target_params()))
 
     def _target_params(self) -> dict[str, torch.Tensor]:
         # read from _modules: the attribute warns until HardUpdate has been attached
