@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import random
 import re
@@ -28,6 +29,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 T = TypeVar("T")
+log = logging.getLogger(__name__)
 
 PROJECT_DIR = Path(__file__).resolve().parents[2]
 MAX_METRICS_PER_CALL = 1000
@@ -107,7 +109,11 @@ def retry(fn: Callable[..., T], *args: Any, attempts: int = 8, **kwargs: Any) ->
                 if reason is not None:
                     raise TrackingLost(f"tracking server stopped answering ({reason})") from exc
                 raise
-            time.sleep(min(5.0, 0.1 * 2**attempt) * (0.5 + random.random()))
+            pause = min(5.0, 0.1 * 2**attempt) * (0.5 + random.random())
+            log.warning(
+                "tracking store busy (database is locked); retry %d in %.1f s", attempt + 1, pause
+            )
+            time.sleep(pause)
     raise AssertionError("unreachable")
 
 
@@ -123,7 +129,7 @@ def connect(uri: str) -> MlflowClient:
     try:
         if uri.startswith("sqlite:///"):
             Path(uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-        client = MlflowClient(tracking_uri=uri)
+        client = retry(MlflowClient, tracking_uri=uri)  # opening the store can meet a lock too
         retry(client.search_experiments, max_results=1)
     except Exception as exc:
         first = str(exc).strip().splitlines()[0].strip() if str(exc).strip() else ""
