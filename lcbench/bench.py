@@ -262,6 +262,10 @@ class TrainingThroughput:
         per_update = self.update_cpu_ms if update_cpu_ms is None else update_cpu_ms
         return decisions * (self.rest_cpu_s_per_decision + 1e-3 * per_update)
 
+    def projected_wall_s(self, decisions: int) -> float:
+        """`projected_s` scaled by this run's wall over CPU time (load from other processes)."""
+        return self.projected_s(decisions) * self.wall_s / self.cpu_s
+
 
 def forward_flop(batch: int) -> float:
     """Multiply-adds x 2 of one forward pass of PAPER.md's network (valid convolutions)."""
@@ -380,7 +384,8 @@ def format_training(result: TrainingThroughput) -> list[str]:
         f" core: {r.projected_s(lo) / 60:.1f}-{r.projected_s(hi) / 60:.1f} min"
         f" (by CPU time: {1e3 * r.rest_cpu_s_per_decision:.2f} ms per decision besides its"
         f" update + {r.update_cpu_ms:.2f} ms per update; the full memories' checkpoints,"
-        " ~45 MB every 5 episodes, come on top)",
+        " ~45 MB every 5 episodes, come on top); at this run's wall rate, shared machine"
+        f" and all: {r.projected_wall_s(lo) / 60:.1f}-{r.projected_wall_s(hi) / 60:.1f} min",
         f"  FLOP bound: {PASSES_PER_UPDATE} passes x {r.forward_flop / 1e6:.1f} MFLOP per"
         f" forward at batch {r.batch_size} = {PASSES_PER_UPDATE * r.forward_flop / 1e6:.0f}"
         f" MFLOP per update; at this core's measured matrix-product rate"
