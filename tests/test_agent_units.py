@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from lcbench.agents.envs import episode_seed
 from lcbench.agents.epsilon import epsilon_report, epsilon_staged, make_schedule
 from lcbench.agents.network import LaneChangeQNet, make_actor
-from lcbench.agents.replay import Memory
+from lcbench.agents.replay import TRANSITION_KEYS, Memory
 
 
 def test_network_has_the_paper_layer_shapes():
@@ -226,3 +226,23 @@ def test_row_windows_backward_is_bitwise_autograds_unfold_backward():
     (expected,) = torch.autograd.grad(plain, h, grad)
     (got,) = torch.autograd.grad(windows, h, grad)
     assert torch.equal(got, expected)
+
+
+@pytest.mark.parametrize("two", [True, False])
+def test_sampling_gives_the_rows_and_rng_stream_of_torchrls_buffer_sample(two):
+    memory = Memory(size=50, batch_size=16, two=two)
+    for i in range(70):  # past the storage's end: the writers wrap
+        memory.add(_transition(i, action=i % 3))
+
+    def stock() -> TensorDict:
+        parts = [b.sample() for b in memory.buffers.values()]
+        return torch.cat(parts, 0).select(*TRANSITION_KEYS)
+
+    for _ in range(5):
+        state = torch.get_rng_state()
+        expected = stock()
+        after_stock = torch.get_rng_state()
+        torch.set_rng_state(state)
+        got = memory.sample()
+        assert torch.equal(torch.get_rng_state(), after_stock)
+        assert (got == expected).all()
