@@ -1,6 +1,6 @@
-"""The Hydra launchers of conf/hydra/launcher/: joblib by default, submitit_local end to end,
-submitit_slurm's partition, time and CPUs per task reaching the sbatch script (no SLURM
-here), and a sweep with one invalid point."""
+"""The Hydra launchers of conf/hydra/launcher/: joblib by default, submitit_slurm's partition,
+time and CPUs per task reaching the sbatch script (no SLURM here), and a submitit_local sweep
+with one invalid point. (joblib sweeps run in test_scale_concurrency and test_scale_server.)"""
 
 from __future__ import annotations
 
@@ -68,56 +68,34 @@ def test_submitit_slurm_takes_partition_time_and_cpus_into_the_sbatch_script(tmp
 
 
 @pytest.mark.slow
-def test_submitit_local_sweep_end_to_end(run_pipeline, tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    proc = run_pipeline(
-        "pipelines.train",
-        "--multirun",
-        "hydra/launcher=submitit_local",
-        "method=keep_lane,rules_only",
-        "env=smoke",
-        "test.episodes=1",
-        "progress=false",
-        f"tracking.uri={uri}",
-        f"hydra.sweep.dir={tmp_path / 'sweep'}",
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "all 2 points finished" in proc.stdout
-    assert list((tmp_path / "sweep" / ".submitit").iterdir())  # it went through submitit
-    client = MlflowClient(tracking_uri=uri)
-    runs = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
-    assert sorted(r.data.tags["lcbench.method"] for r in runs) == ["keep_lane", "rules_only"]
-    for run in runs:
-        assert run.info.status == "FINISHED"
-        assert len(client.get_metric_history(run.info.run_id, "test/avg_speed_mph")) == 1
-        assert "test/safety_rate" in run.data.metrics
-
-
-@pytest.mark.slow
-def test_a_sweep_with_one_invalid_point_fails_that_point_only(run_pipeline, tmp_path):
+def test_submitit_local_sweep_with_one_invalid_point(run_pipeline, tmp_path):
+    """One sweep for two items (a process per point is dear here): submitit_local end to end
+    into MLflow, and a bad point that fails alone, in its own log and in the summary."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     sweep = tmp_path / "sweep"
     proc = run_pipeline(
         "pipelines.train",
         "--multirun",
+        "hydra/launcher=submitit_local",
         "method=keep_lane",
         "env=smoke",
-        "test.episodes=1",
+        "test.episodes=2",
         "progress=false",
         "agent.lr=0.00025,0",
         f"tracking.uri={uri}",
         f"hydra.sweep.dir={sweep}",
     )
     assert proc.returncode != 0
+    assert list((sweep / ".submitit").iterdir())  # the jobs went through submitit
     summary = proc.stderr[proc.stderr.index("lcbench-train: sweep") :].splitlines()
     assert summary[0].endswith(": 1 of 2 points failed"), summary
     assert summary[1].startswith("  failed #1 agent.lr=0,")
     assert "bad input: agent.lr=0.0: must be positive" in summary[1]
 
-    status = {
-        json.loads(p.read_text())["num"]: json.loads(p.read_text())
-        for p in sweep.rglob(STATUS_FILE)
-    }
+    status = {}
+    for path in sweep.rglob(STATUS_FILE):
+        record = json.loads(path.read_text())
+        status[record["num"]] = record
     assert status[0]["status"] == "COMPLETED" and status[1]["status"] == "FAILED"
     assert f"(log: {status[1]['log']})" in summary[1]
     bad_log = open(status[1]["log"]).read()  # the point's own log says why
@@ -125,6 +103,8 @@ def test_a_sweep_with_one_invalid_point_fails_that_point_only(run_pipeline, tmp_
     assert "must be positive" not in open(status[0]["log"]).read()
 
     client = MlflowClient(tracking_uri=uri)
-    runs = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
-    assert len(runs) == 1 and runs[0].info.status == "FINISHED"  # the good point ran
-    assert runs[0].data.params["agent.lr"] == "0.00025"
+    (run,) = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
+    assert run.info.status == "FINISHED" and run.data.params["agent.lr"] == "0.00025"
+    assert run.data.tags["lcbench.method"] == "keep_lane"
+    steps = [m.step for m in client.get_metric_history(run.info.run_id, "test/avg_speed_mph")]
+    assert steps == [0, 1] and "test/safety_rate" in run.data.metrics
