@@ -14,7 +14,8 @@ import pytest
 from conftest import REPO, SHORT_HTTP_RETRIES, free_port
 from mlflow.tracking import MlflowClient
 
-pytestmark = pytest.mark.slow
+from lcbench import tracking
+
 TRAIN_KEYS = [
     "train/avg_speed_mph",
     "train/lane_changes",
@@ -33,6 +34,7 @@ def _lines(text: str) -> list[str]:
     return [line for line in text.splitlines() if line.strip()]
 
 
+@pytest.mark.slow
 def test_smoke_pipeline_over_http_and_the_report_reads_it_back(
     mlflow_server, run_pipeline, tmp_path
 ):
@@ -86,6 +88,7 @@ def test_smoke_pipeline_over_http_and_the_report_reads_it_back(
     assert "logged to MLflow run" in proc.stdout and mlflow_server.url in proc.stdout
 
 
+@pytest.mark.slow
 def test_server_down_at_sweep_start_is_one_line_before_any_job(run_pipeline, tmp_path):
     url = f"http://127.0.0.1:{free_port()}"  # nobody listens there
     sweep = tmp_path / "sweep"
@@ -120,6 +123,7 @@ def _logged(db, experiment: str, key: str = "train/decisions") -> int:
         return 0
 
 
+@pytest.mark.slow
 def test_server_lost_mid_run_then_the_same_command_completes_the_run(mlflow_server, tmp_path):
     episodes = 8
     command = [
@@ -168,3 +172,18 @@ def test_server_lost_mid_run_then_the_same_command_completes_the_run(mlflow_serv
     for key in TRAIN_KEYS:  # every episode exactly once
         steps = sorted(m.step for m in client.get_metric_history(run_id, key))
         assert steps == list(range(episodes)), key
+
+
+def test_a_lost_server_is_not_mistaken_for_a_run_without_checkpoint(monkeypatch):
+    """Resuming while the server is away must stop, not start the run over (which would log
+    its episodes twice)."""
+    for key, value in {**SHORT_HTTP_RETRIES, "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0"}.items():
+        monkeypatch.setenv(key, value)
+    url = f"http://127.0.0.1:{free_port()}"
+    run = tracking.Run(MlflowClient(tracking_uri=url), "0" * 32)
+    t0 = time.monotonic()
+    with pytest.raises(tracking.TrackingLost, match=r"stopped answering \(http://127.0.0.1:\d+: "):
+        run.load_checkpoint()
+    with pytest.raises(tracking.TrackingLost):
+        run.log_summary({"x": 1.0})
+    assert time.monotonic() - t0 < 30
