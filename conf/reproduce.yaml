@@ -7,7 +7,7 @@ defaults:
   - _self_
 
 experiments: [paper_table, reward_ablation]
-jobs: 2                      # parallel training jobs (joblib), one per core
+jobs: -1                     # parallel training jobs (joblib); -1: one per core
 launcher: joblib             # any conf/hydra/launcher option, e.g. submitit_slurm
 train_overrides: []          # extra overrides for every sweep point, e.g. [train.episodes=20]
 report: true

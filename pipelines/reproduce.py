@@ -28,7 +28,7 @@ LAUNCHERS = sorted(p.stem for p in (REPO_ROOT / "conf" / "hydra" / "launcher").g
 @dataclass
 class ReproduceConfig:
     experiments: list[str] = field(default_factory=lambda: ["paper_table", "reward_ablation"])
-    jobs: int = 2
+    jobs: int = -1
     launcher: str = "joblib"
     train_overrides: list[str] = field(default_factory=list)
     report: bool = True
@@ -53,8 +53,8 @@ def check(cfg: ReproduceConfig) -> None:
             f"lcbench-reproduce: error: launcher: unknown {cfg.launcher!r}; "
             f"allowed: {', '.join(LAUNCHERS)}"
         )
-    if cfg.jobs < 1:
-        raise SystemExit(f"lcbench-reproduce: error: jobs: must be >= 1, got {cfg.jobs}")
+    if cfg.jobs < 1 and cfg.jobs != -1:
+        raise SystemExit(f"lcbench-reproduce: error: jobs: must be >= 1 or -1, got {cfg.jobs}")
 
 
 def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:

@@ -1,6 +1,6 @@
 # Local parallel jobs, one per core (the default launcher for --multirun).
 _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
-n_jobs: 2
+n_jobs: -1                 # one job per core
 backend: null
 prefer: processes
 require: null
