@@ -325,11 +325,5 @@ class LaneChangeEnv(AbstractEnv):
             self.viewer.enabled = True
         return super().render()
 
-    def _is_terminated(self) -> bool:
-        return False
-
-    def _is_truncated(self) -> bool:
-        return self.distance >= self.config["lap_length_m"]
-
 
 __all__ = ["LaneChangeEnv", "ConfigError", "KEEP", "RIGHT", "LEFT"]

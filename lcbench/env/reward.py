@@ -8,7 +8,7 @@ collision term; the terms are returned separately so they can be logged.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 
 
 @dataclass(frozen=True)
@@ -82,7 +82,3 @@ def reward_terms(params: RewardParams, outcome: DecisionOutcome) -> dict[str, fl
             terms["lane_change"] = params.r_ch3
     terms["chain"] = params.r_chain * outcome.chain_collisions
     return terms
-
-
-def as_dict(params: RewardParams) -> dict:
-    return asdict(params)

@@ -94,9 +94,6 @@ class TrafficCore(ABC):
         """Bring `road.vehicles` up to date before highway-env draws it."""
         return None
 
-    def _lane_y(self, lane: int) -> float:
-        return lane * self.params.lane_width
-
     def _initial_slots(self, ego_x: float) -> list[tuple[float, int, float]]:
         """(x, lane, desired speed) of the initial traffic: uniform in the window, spaced."""
         p = self.params
