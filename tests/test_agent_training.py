@@ -10,8 +10,10 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from lcbench import tracking
 from lcbench.agents.dqn import DQNAgent, train_dqn
 from lcbench.agents.envs import make_gym_env
+from lcbench.agents.evaluate import run_episodes
 from lcbench.agents.policies import BASELINES, greedy_policy
 from lcbench.config import Config
 
@@ -68,6 +70,7 @@ def test_same_config_and_seed_give_identical_episodes_and_resume_matches():
     assert [r["episode"] for r in records] == [0, 1, 2]
     assert agent.updates > 0 and timing["decisions"] == sum(r["decisions"] for r in records)
     assert set(timing) >= {"decisions_per_s", "update_ms", "share_simulation", "share_update"}
+    assert all(set(tracking.EPISODE_METRICS["train"]) <= set(r) for r in records)
     _, again, _, _ = _train(cfg)
     assert again == records
     # resume from the checkpoint after episode 1: episode 2 comes out exactly the same
@@ -117,6 +120,12 @@ def test_baselines_drive_a_lap(name):
     assert set(actions) <= {0, 1, 2}
     if name == "keep_lane":
         assert info["episode_lane_changes"] == 0
+
+
+def test_test_episodes_carry_every_metric_the_report_reads():
+    records = run_episodes(_cfg()["env"], BASELINES["keep_lane"], 0, 2, progress=False)
+    assert [r["episode"] for r in records] == [0, 1]
+    assert all(set(tracking.EPISODE_METRICS["test"]) <= set(r) for r in records)
 
 
 def test_one_uniform_buffer_trains_too():

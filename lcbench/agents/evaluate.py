@@ -8,8 +8,6 @@ from tqdm import tqdm
 
 from lcbench.agents.envs import EPISODE_INFO, make_gym_env
 
-TEST_KEYS = tuple(EPISODE_INFO) + ("return",)
-
 
 def run_episodes(
     env_cfg: dict,

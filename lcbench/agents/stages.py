@@ -17,23 +17,10 @@ from mlflow.tracking import MlflowClient
 from lcbench import tracking
 from lcbench.agents.dqn import train_dqn
 from lcbench.agents.envs import episode_seed
-from lcbench.agents.evaluate import TEST_KEYS, run_episodes, summarize
+from lcbench.agents.evaluate import run_episodes, summarize
 from lcbench.agents.policies import BASELINES, greedy_policy
 from lcbench.config import LEARNING_METHODS, env_kwargs
 
-TRAIN_KEYS = (
-    "avg_speed_mph",
-    "lane_changes",
-    "collisions",
-    "chain_collisions",
-    "return",
-    "epsilon",
-    "rule_vetoes",
-    "decisions",
-    "distance_m",
-    "updates",
-    "loss",
-)
 log = logging.getLogger(__name__)
 SENTINEL = "train/decisions"  # every episode logs it, in the same call as its other metrics
 VIDEO_METHODS = ("dqn", "rule_dqn", "keep_lane")  # policies that need only the observation
@@ -75,7 +62,7 @@ def train_stage(
         if checkpoint is not None:  # episodes checkpointed but not yet logged before the kill
             logged = run.logged_steps(SENTINEL)
             missing = [r for r in checkpoint["records"] if r["episode"] not in logged]
-            run.log_episodes(missing, "train", TRAIN_KEYS)
+            run.log_episodes(missing, "train", tracking.EPISODE_METRICS["train"])
             run.save_q_network(checkpoint["q_network"])  # in case the kill cut its upload short
         else:  # killed before its first checkpoint, maybe even before its params were in
             run.log_config(cfg)
@@ -89,7 +76,7 @@ def train_stage(
     def on_checkpoint(state: dict, new_records: list[dict]) -> None:
         try:
             run.save_checkpoint(state, state["q_network"])
-            run.log_episodes(new_records, "train", TRAIN_KEYS)
+            run.log_episodes(new_records, "train", tracking.EPISODE_METRICS["train"])
         except Exception as exc:
             raise tracking.TrackingError(
                 f"lost the tracking store after episode {state['episode']} ({_first_line(exc)});"
@@ -159,7 +146,7 @@ def evaluate_stage(
         records = run_episodes(
             cfg["env"], make_policy, cfg["seed"], cfg["test"]["episodes"], progress
         )
-        run.log_episodes(records, "test", TEST_KEYS)
+        run.log_episodes(records, "test", tracking.EPISODE_METRICS["test"])
         summary = summarize(records)
         run.log_summary(summary)
         if cfg["test"]["video"]:

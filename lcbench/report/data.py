@@ -34,28 +34,6 @@ TAG = {
     "config_hash": "lcbench.config_hash",
 }
 
-# Per-episode metric names (without the "train/" or "test/" prefix) the report reads.
-EPISODE_METRICS = {
-    "train": (
-        "avg_speed_mph",
-        "lane_changes",
-        "collisions",
-        "return",
-        "epsilon",
-        "rule_vetoes",
-        "decisions",
-        "chain_collisions",
-        "distance_m",
-    ),
-    "test": (
-        "avg_speed_mph",
-        "lane_changes",
-        "collisions",
-        "chain_collisions",
-        "distance_m",
-        "return",
-    ),
-}
 SUMMARY_METRICS = ("test/safety_rate", "test/mean_avg_speed_mph", "test/mean_lane_changes")
 
 # Columns that identify one logical run; a repeated one (same tags) keeps only the newest.
@@ -134,7 +112,7 @@ def _seed(value: str | None) -> int | None:
 def _history(client: MlflowClient, run_id: str, stage: str) -> pd.DataFrame:
     """Per-episode metrics of one run, wide; a step logged twice keeps its latest value."""
     frames = []
-    for name in EPISODE_METRICS.get(stage, ()):
+    for name in tracking.EPISODE_METRICS.get(stage, ()):
         hist = tracking.retry(client.get_metric_history, run_id, f"{stage}/{name}")
         if not hist:
             continue

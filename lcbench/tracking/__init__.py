@@ -47,6 +47,33 @@ PACKAGES = (
     "hydra-core",
     "numpy",
 )
+# Per-episode metric names, logged as "<stage>/<name>" with step = episode index. The one list
+# the stages write and the report reads (docs/contracts.md).
+EPISODE_METRICS = {
+    "train": (
+        "avg_speed_mph",
+        "lane_changes",
+        "collisions",
+        "chain_collisions",
+        "return",
+        "epsilon",
+        "rule_vetoes",
+        "decisions",
+        "distance_m",
+        "updates",
+        "loss",
+    ),
+    "test": (
+        "avg_speed_mph",
+        "lane_changes",
+        "collisions",
+        "chain_collisions",
+        "rule_vetoes",
+        "decisions",
+        "distance_m",
+        "return",
+    ),
+}
 # Keys that change how a run is executed or recorded but not what it computes.
 NOT_HASHED = (
     "tracking",
