@@ -11,6 +11,7 @@ import lcbench  # noqa: F401  (registers the environment)
 from lcbench.env import ENV_ID, ConfigError, LaneChangeEnv
 from lcbench.env.ego import MPH
 from lcbench.env.observation import encode
+from lcbench.env.traffic import lane_band, lane_of
 
 SHORT = {"lap_length_m": 400.0}
 
@@ -304,3 +305,12 @@ def test_trajectory_history_rendering_works(monkeypatch):
     env.step(0)
     assert env.render().std() > 0
     env.close()
+
+
+def test_lane_band_scalar_and_vector_agree():
+    """The ego (scalar, per step) and the traffic snapshots (arrays) use one lane-band rule."""
+    y = np.linspace(-6.0, 14.0, 401)
+    bands = lane_of(y, 4.0, 3)
+    assert bands.tolist() == [lane_band(float(v), 4.0, 3) for v in y]
+    assert bands[0] == 0 and bands[-1] == 2
+    assert lane_band(1.99, 4.0, 3) == 0 and lane_band(2.0, 4.0, 3) == 1

@@ -7,6 +7,8 @@ from collections.abc import Callable
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from lcbench.env.traffic import lane_band
+
 MPH = 0.44704
 """Metres per second in one mile per hour."""
 
@@ -53,8 +55,7 @@ class EgoVehicle(ControlledVehicle):
 
     def band(self) -> int:
         """The lane band that holds the ego's centre (0 = leftmost)."""
-        lane = int(self.position[1] / self.lane_width + 0.5)
-        return min(max(lane, 0), self.lanes_count - 1)
+        return lane_band(self.position[1], self.lane_width, self.lanes_count)
 
     def gap_ahead(self) -> tuple[float, float] | None:
         """Bumper-to-bumper gap and speed of the nearest car ahead in the ego's lanes."""

@@ -521,9 +521,7 @@ class FastTraffic(TrafficCore):
     def _row_lists(self) -> tuple[list, ...]:
         """x, y, heading, speed and centre lane of every row as Python lists (scalar work)."""
         if self._lists is None:
-            # lane_of, without np.clip's overhead.
-            band = np.floor(self.y / self.params.lane_width + 0.5)
-            lanes = np.minimum(np.maximum(band, 0), self.params.lanes_count - 1).astype(int)
+            lanes = lane_of(self.y, self.params.lane_width, self.params.lanes_count)
             self._lists = (
                 self.x.tolist(),
                 self.y.tolist(),

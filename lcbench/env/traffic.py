@@ -8,6 +8,7 @@ highway-env's own `IDMVehicle` objects stepped by highway-env's `Road`. A faster
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -51,9 +52,15 @@ class StepEvents:
     """One entry per colliding pair of traffic vehicles: the pair's mean x."""
 
 
-def lane_of(y: np.ndarray | float, lane_width: float, lanes_count: int) -> np.ndarray:
+def lane_band(y: float, lane_width: float, lanes_count: int) -> int:
     """The lane band that holds a lateral position (lane 0 is centred on y = 0)."""
-    return np.clip(np.floor(np.asarray(y) / lane_width + 0.5), 0, lanes_count - 1).astype(int)
+    return min(max(math.floor(y / lane_width + 0.5), 0), lanes_count - 1)
+
+
+def lane_of(y: np.ndarray, lane_width: float, lanes_count: int) -> np.ndarray:
+    """`lane_band` of many positions at once."""
+    band = np.floor(np.asarray(y) / lane_width + 0.5)
+    return np.minimum(np.maximum(band, 0), lanes_count - 1).astype(int)
 
 
 class TrafficCore(ABC):
@@ -230,7 +237,7 @@ class HighwayEnvTraffic(TrafficCore):
     def leader(self, x: float, lane: int) -> tuple[float, float] | None:
         best = None
         for v in self.traffic:
-            if lane_of(v.position[1], self.params.lane_width, self.params.lanes_count) != lane:
+            if lane_band(v.position[1], self.params.lane_width, self.params.lanes_count) != lane:
                 continue
             dx = v.position[0] - x
             if dx > 0 and (best is None or dx < best[0]):
