@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
@@ -92,6 +93,25 @@ def _train_metrics(method, seed):
     }
 
 
+def _log_cost(client, rid, resumed):
+    """perf/ metrics as a training run logs them: 300 s, 30,000 decisions, 60% updating; a
+    resumed run logs two segments (100 s at 50% and 200 s at 80% updating)."""
+    if resumed:
+        segments = [(0, 100.0, 10_000, 0.5), (6, 200.0, 20_000, 0.8)]
+    else:
+        segments = [(0, 300.0, 30_000, 0.6)]
+    for step, seconds, decisions, update in segments:
+        values = {
+            "perf/seconds": seconds,
+            "perf/cpu_seconds": seconds,
+            "perf/decisions": decisions,
+            "perf/updates": decisions,
+            "perf/share_update": update,
+            "perf/share_simulation": 1 - update,
+        }
+        client.log_batch(rid, metrics=[Metric(k, v, 2_000 + step, step) for k, v in values.items()])
+
+
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("mlflow")
@@ -114,6 +134,7 @@ def store(tmp_path_factory):
                 _tags(method, "paper", rules, s, "train", "paper_table"),
                 _train_metrics(method, s),
             )
+            _log_cost(client, tr, resumed=method == "rule_dqn" and s == 0)
             _log_run(
                 client,
                 exp_id,
@@ -196,6 +217,7 @@ def test_every_file_is_written(report):
         "paper_table.tex",
         "ablation_table.md",
         "ablation_table.csv",
+        "compute.md",
         "index.html",
         "figures/lane_changes_train_test.png",
         "figures/training_curves.png",
@@ -277,6 +299,26 @@ def test_ablation_table(report):
     assert float(paper_on["chain_collisions"]) == 0.0
     md = (report.out_dir / "ablation_table.md").read_text()
     assert md.count("no runs") == 8 * 5 and "Chain collisions / episode" in md
+
+
+def test_compute_table_sums_what_the_runs_logged(report):
+    table = report.compute.set_index(["experiment", "stage"])
+    train = table.loc[("paper_table", "train")]
+    assert train["runs"] == 6 and train["timed_runs"] == 6
+    assert train["total_min"] == pytest.approx(30.0) and train["per_run_min"] == pytest.approx(5.0)
+    assert train["decisions_per_run"] == pytest.approx(30_000)
+    assert train["decisions_per_s"] == pytest.approx(100.0)
+    # 5 runs x 300 s at 60% and the resumed run's 100 s at 50% + 200 s at 80%, over 1800 s.
+    assert train["share_update"] == pytest.approx(1110 / 1800)
+    assert train["share_update"] + train["share_simulation"] == pytest.approx(1.0)
+    assert pd.isna(train["share_collector"])
+    test = table.loc[("paper_table", "test")]
+    assert test["runs"] == 9 and test["timed_runs"] == 9 and pd.isna(test["decisions_per_s"])
+    assert table.loc[("reward_ablation", "test")]["runs"] == 4
+    assert ("reward_ablation", "train") not in table.index
+    md = (report.out_dir / "compute.md").read_text()
+    assert "| paper_table | train | 6 | 30.0 | 5.00 | 30.0 | 30,000 | 100 | 61.7 | 38.3 | — |" in md
+    assert "Compute" in (report.out_dir / "index.html").read_text()
 
 
 def test_html_is_self_contained(report):
@@ -412,6 +454,7 @@ def test_report_against_a_tracking_server(server, tmp_path):
                 _tags(method, "paper", rules, s, "train", "paper_table"),
                 _train_metrics(method, s),
             )
+            _log_cost(client, tr, resumed=method == "rule_dqn" and s == 0)
             _log_run(
                 client,
                 exp_id,

@@ -18,6 +18,8 @@ from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
 from lcbench.report import figures, lap
+from lcbench.report.compute import INTRO as COMPUTE_INTRO
+from lcbench.report.compute import compute_display, compute_markdown, compute_table
 from lcbench.report.data import REPO_ROOT, RunData, load_runs
 from lcbench.report.html import Section, render_page
 from lcbench.report.tables import (
@@ -87,6 +89,7 @@ class ReportResult:
     paper: pd.DataFrame
     ablation: pd.DataFrame
     comparison: Comparison
+    compute: pd.DataFrame
     gif_note: str
     report_run_id: str | None
     data: RunData
@@ -99,6 +102,7 @@ FILES = {
     "paper_seeds_csv": "paper_table_per_seed.csv",
     "ablation_md": "ablation_table.md",
     "ablation_csv": "ablation_table.csv",
+    "compute_md": "compute.md",
     "lane_changes_png": "figures/lane_changes_train_test.png",
     "training_png": "figures/training_curves.png",
     "ablation_png": "figures/reward_ablation.png",
@@ -199,7 +203,9 @@ def _gif(cfg: ReportConfig, data: RunData, path: Path) -> tuple[Path | None, str
     return clip.path, clip.description
 
 
-def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_note, pstats) -> str:
+def _html(
+    cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_note, pstats, ctable
+) -> str:
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     n_train = int((data.runs["stage"] == "train").sum()) if len(data.runs) else 0
     n_test = int((data.runs["stage"] == "test").sum()) if len(data.runs) else 0
@@ -258,6 +264,11 @@ def _html(cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_n
     s.text(gif_note, cls)
     if gif_path is not None:
         s.image(gif_path, "Test lap rendered by highway-env; the view follows the ego")
+    sections.append(s)
+    s = Section("Compute")
+    s.text(COMPUTE_INTRO)
+    header, rows = compute_display(ctable)
+    s.table(header, rows, text_cols=(0, 1, 2))
     sections.append(s)
     s = Section("Per-seed test results")
     s.raw("<details><summary>One row per FINISHED test run behind the paper table</summary>")
@@ -339,6 +350,8 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     atable = ablation_table(astats, boot, rewards=cfg.rewards)
     files["ablation_md"].write_text(_ablation_markdown(cfg, atable))
     atable.to_csv(files["ablation_csv"], index=False)
+    ctable = compute_table(data.runs)
+    files["compute_md"].write_text(compute_markdown(ctable))
 
     figures.lane_changes_train_test(
         data,
@@ -369,11 +382,11 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     if gif_path is None:
         files["gif"] = None
     files["html"].write_text(
-        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note, pstats)
+        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note, pstats, ctable)
     )
     rid = _log_report_run(cfg, data.tracking_uri, out, files) if cfg.log_to_mlflow else None
     log.info("report written to %s%s", out, f" and logged to run {rid}" if rid else "")
-    return ReportResult(out, files, ptable, atable, comparison, gif_note, rid, data)
+    return ReportResult(out, files, ptable, atable, comparison, ctable, gif_note, rid, data)
 
 
 __all__ = ["ReportConfig", "GifConfig", "ReportResult", "build_report", "METRICS"]

@@ -35,6 +35,15 @@ TAG = {
 }
 
 SUMMARY_METRICS = ("test/safety_rate", "test/mean_avg_speed_mph", "test/mean_lane_changes")
+# What a training run logs about its own cost (`perf/<name>`, one value per training segment:
+# a resumed run logs one per start). Totals add up over segments; shares are of the seconds.
+PERF_TOTALS = ("seconds", "cpu_seconds", "decisions", "updates")
+PERF_SHARES = ("update", "simulation", "collector", "checkpoint", "tracking", "other")
+PERF_COLUMNS = (
+    "run_s",
+    *(f"perf/{k}" for k in PERF_TOTALS[1:]),
+    *(f"share_{k}" for k in PERF_SHARES),
+)
 
 # Columns that identify one logical run; a repeated one (same tags) keeps only the newest.
 RUN_KEY = ("experiment", "method", "reward", "rules", "seed", "stage")
@@ -134,6 +143,37 @@ def _history(client: MlflowClient, run_id: str, stage: str) -> pd.DataFrame:
     return wide
 
 
+def _train_cost(client: MlflowClient, run) -> dict:
+    """A training run's logged cost, summed over its segments (see PERF_TOTALS)."""
+    keys = [f"perf/{k}" for k in PERF_TOTALS] + [f"perf/share_{k}" for k in PERF_SHARES]
+    rid = run.info.run_id
+    segments = tracking.retry(client.get_metric_history, rid, "perf/seconds")
+    if len(segments) > 1:
+        hist = {
+            k: {m.step: m.value for m in tracking.retry(client.get_metric_history, rid, k)}
+            for k in keys
+        }
+    else:
+        hist = {k: {0: run.data.metrics[k]} for k in keys if k in run.data.metrics}
+    seconds = hist.get("perf/seconds", {})
+    total = sum(seconds.values())
+    cost = {"run_s": total if seconds else None}
+    for k in PERF_TOTALS[1:]:
+        values = hist.get(f"perf/{k}")
+        cost[f"perf/{k}"] = sum(values.values()) if values else None
+    for k in PERF_SHARES:
+        values = hist.get(f"perf/share_{k}")
+        weighted = sum(v * seconds.get(step, 0.0) for step, v in (values or {}).items())
+        cost[f"share_{k}"] = weighted / total if values and total else None
+    return cost
+
+
+def _test_cost(run) -> dict:
+    """A test run has no perf metrics: its cost is its duration, start to end."""
+    end, start = run.info.end_time, run.info.start_time
+    return {"run_s": (end - start) / 1000 if end and start else None}
+
+
 def load_runs(
     tracking_uri: str | None = None,
     *,
@@ -170,8 +210,10 @@ def load_runs(
                 row["experiment"] = row["experiment"] or "adhoc"
                 for key in SUMMARY_METRICS:
                     row[key] = run.data.metrics.get(key)
+                row.update(_train_cost(client, run) if stage == "train" else _test_cost(run))
                 rows.append(row)
     cols = ["run_id", "experiment_id", "start_time", "run_name", *TAG, *SUMMARY_METRICS]
+    cols += PERF_COLUMNS
     runs = pd.DataFrame(rows, columns=cols)
     if not runs.empty:
         runs = runs.sort_values("start_time")
