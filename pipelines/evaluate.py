@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 from lcbench.agents.stages import evaluate_stage, find_finished_train_run
 from lcbench.config import LEARNING_METHODS
 from lcbench.tracking import run_labels
-from pipelines._common import BadInput, open_store, precheck, run_job
+from pipelines._common import BadInput, open_store, precheck, run_job, summarized_sweep
 
 log = logging.getLogger("lcbench")
 
@@ -49,7 +49,8 @@ def _hydra_main(cfg: DictConfig) -> dict:
 
 def main() -> None:
     precheck(sys.argv[1:], "config")
-    _hydra_main()
+    with summarized_sweep("lcbench-evaluate"):
+        _hydra_main()
 
 
 if __name__ == "__main__":

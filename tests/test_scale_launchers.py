@@ -108,3 +108,27 @@ def test_submitit_local_sweep_with_one_invalid_point(run_pipeline, tmp_path):
     assert run.data.tags["lcbench.method"] == "keep_lane"
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "test/avg_speed_mph")]
     assert steps == [0, 1] and "test/safety_rate" in run.data.metrics
+
+
+@pytest.mark.slow
+def test_evaluate_sweep_summarizes_its_points_too(run_pipeline, tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    proc = run_pipeline(
+        "pipelines.evaluate",
+        "--multirun",
+        "method=keep_lane",
+        "env=smoke",
+        "test.episodes=1",
+        "progress=false",
+        "agent.lr=0,0.00025",
+        f"tracking.uri={uri}",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    )
+    assert proc.returncode != 0
+    summary = proc.stderr[proc.stderr.index("lcbench-evaluate: sweep") :].splitlines()
+    assert summary[0].endswith(": 1 of 2 points failed"), summary
+    assert summary[1].startswith("  failed #0 agent.lr=0,")
+    assert "bad input: agent.lr=0.0: must be positive" in summary[1]
+    client = MlflowClient(tracking_uri=uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
+    assert run.info.status == "FINISHED" and run.data.params["agent.lr"] == "0.00025"
