@@ -270,13 +270,19 @@ def reward_ablation(
         ax.set_ylabel(m.label)
         ax.set_ylim(bottom=0)
         ax.set_title(m.label)
-        ax.legend(fontsize=8)
+        values = table.loc[table["n_seeds"].fillna(0) > 0, m.key].dropna()
+        if len(values) and (values == 0).all():
+            ax.text(0.5, 0.5, "0 in every run", transform=ax.transAxes, ha="center", fontsize=11)
+        if len(axes) == n:  # no spare panel for the shared legend
+            ax.legend(fontsize=8)
     for ax in axes[n:]:
         ax.axis("off")
     if len(axes) > n:
+        handles, labels = axes[0].get_legend_handles_labels()
+        axes[n].legend(handles, labels, loc="upper left", fontsize=11, frameon=False)
         axes[n].text(
             0.05,
-            0.6,
+            0.45,
             "bar: mean over seeds\nerror bar: bootstrap interval over seeds\n"
             "'no runs': no FINISHED test run\nfor that variant and filter setting",
             transform=axes[n].transAxes,
