@@ -10,17 +10,16 @@ import csv
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import REPO, free_port
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from lcbench.report.build import GifConfig, ReportConfig, build_report
 from lcbench.report.tables import BootstrapConfig
 
-REPO = Path(__file__).resolve().parents[1]
 SEEDS = (0, 1, 2)
 N_TEST, N_TRAIN, EPISODE_M = 10, 12, 5000.0
 
@@ -395,56 +394,9 @@ def test_cli_rejects_a_misspelt_key(tmp_path):
     assert "bootstrp" in proc.stderr
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture
-def server(tmp_path):
-    """A real `mlflow server` on 127.0.0.1 with its own SQLite store and served artifacts."""
-    import time
-    import urllib.request
-
-    port = _free_port()
-    cmd = [
-        str(Path(sys.executable).with_name("mlflow")),
-        "server",
-        "--backend-store-uri",
-        f"sqlite:///{tmp_path / 'server.db'}",
-        "--artifacts-destination",
-        str(tmp_path / "served"),
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--workers",
-        "1",
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                with urllib.request.urlopen(f"{url}/health", timeout=2):
-                    break
-            except OSError:
-                if time.time() > deadline or proc.poll() is not None:
-                    raise RuntimeError("mlflow server did not come up") from None
-                time.sleep(0.5)
-        yield url
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
-
-
 @pytest.mark.slow
-def test_report_against_a_tracking_server(server, tmp_path):
-    client = MlflowClient(tracking_uri=server)
+def test_report_against_a_tracking_server(mlflow_server, tmp_path):
+    client = MlflowClient(tracking_uri=mlflow_server.url)
     exp_id = client.create_experiment("lcbench")
     for method, rules in (("dqn", "off"), ("rule_dqn", "on")):
         for s in (0, 1):
@@ -462,7 +414,7 @@ def test_report_against_a_tracking_server(server, tmp_path):
                 _test_metrics(method, s),
             )
     cfg = ReportConfig(
-        tracking_uri=server,
+        tracking_uri=mlflow_server.url,
         out_dir=str(tmp_path / "out"),
         progress=False,
         bootstrap=BootstrapConfig(n_resamples=500),
@@ -475,7 +427,7 @@ def test_report_against_a_tracking_server(server, tmp_path):
     # The report run's artifacts went through the server's artifact proxy.
     top = {a.path for a in client.list_artifacts(res.report_run_id)}
     assert "index.html" in top
-    assert any((tmp_path / "served").rglob("index.html"))
+    assert any(mlflow_server.artifacts.rglob("index.html"))
 
 
 def test_cli_fails_in_one_line_without_a_store(tmp_path):
@@ -488,7 +440,7 @@ def test_cli_fails_in_one_line_without_a_store(tmp_path):
 
 
 def test_cli_fails_in_one_line_for_an_unreachable_server(tmp_path):
-    port = _free_port()
+    port = free_port()
     proc = _cli(f"out_dir={tmp_path / 'out'}", f"tracking_uri=http://127.0.0.1:{port}")
     assert proc.returncode == 1
     assert "is not reachable" in proc.stderr.strip().splitlines()[-1]
