@@ -2,6 +2,15 @@
 
 Every reference here is real highway-env: `IDMVehicle.act()` on hand-built scenes, and the
 stock core (`HighwayEnvTraffic`, i.e. `Road.act()`/`Road.step()`) on the same seeds.
+
+What the two cores share, an equivalence test cannot check: where traffic is placed at the start
+(`TrafficCore._initial_slots`) and where a recycled vehicle re-enters (`TrafficCore._respawn_slot`)
+are one base-class method on both sides, and the resolution of a step (which crashed vehicles
+pair up, where the pair is reported, that the crashed and the out-of-window vehicles are
+recycled) is the same rule written twice (`HighwayEnvTraffic.step` and `FastTraffic._resolve`,
+in the same order with the same RNG draws). A mistake there would be the same mistake on both
+sides. The tests after the equivalence tests check those parts on their own, against rules
+computed here from `TrafficParams` and the scene's geometry.
 """
 
 from __future__ import annotations
@@ -117,6 +126,10 @@ def _core_pair(seed: int, ego_speed: float = 20.0):
 
 
 def test_same_lap_as_the_stock_core_for_the_same_seed():
+    """Stock and fast cores step the same populated traffic identically. Shared, so not checked
+    by this comparison: the initial placement and the respawn slots (base-class code on both
+    sides) and the recycling rule (written the same in both); see the tests of the shared parts
+    below."""
     stock, fast = _core_pair(seed=3)
     for step in range(450):
         stock_events = stock.step(DT)
@@ -171,6 +184,10 @@ def _drive_until_collision(core_cls, scene, ego_kwargs, steps: int = 150):
     ],
 )
 def test_ego_collision_is_seen_at_the_step_it_happens(scene, ego_kwargs):
+    """Same collision step on both cores. The contact test is highway-env's polygon test on
+    both sides (`Road.step` there, `are_polygons_intersecting` here) and the respawn of the hit
+    vehicle is base-class code, so this compares the dynamics up to the contact, not the
+    contact rule itself (checked on its own in the collision-report test below)."""
     stock = _drive_until_collision(HighwayEnvTraffic, scene, ego_kwargs)
     fast = _drive_until_collision(FastTraffic, scene, ego_kwargs)
     assert stock, "the scene must make the ego crash"
@@ -178,6 +195,7 @@ def test_ego_collision_is_seen_at_the_step_it_happens(scene, ego_kwargs):
 
 
 def test_ego_changing_lane_into_a_car_alongside_collides_at_the_same_step():
+    """Same collision step on both cores; shares the contact test as the test above."""
     results = []
     for cls in (HighwayEnvTraffic, FastTraffic):
         road = make_road(0)
@@ -192,6 +210,10 @@ def test_ego_changing_lane_into_a_car_alongside_collides_at_the_same_step():
 
 
 def test_traffic_collisions_are_reported_like_the_stock_core():
+    """Both cores report the same traffic collisions at the same x. The pairing and the
+    midpoint rule are written the same on both sides (`HighwayEnvTraffic.step`,
+    `FastTraffic._resolve`): `test_an_overlapping_pair_is_reported_once_at_its_midpoint`
+    checks them against a hand-computed midpoint."""
     # A fast car closing on a stopped one: IDM cannot brake hard enough (ACC_MAX = 6).
     scene = [(260.0, 0, 30.0, 30.0), (272.0, 0, 0.0, 0.1), (300.0, 2, 15.0, 15.0)]
     reports = []
@@ -229,6 +251,7 @@ def test_sync_render_puts_every_vehicle_where_the_arrays_have_it():
 
 
 def test_leader_and_snapshot_agree_with_the_stock_core():
+    """Same leaders on both cores; both snapshots take their lanes from `traffic.lane_of`."""
     stock, fast = _core_pair(seed=8)
     for _ in range(60):
         stock.step(DT)
@@ -240,6 +263,203 @@ def test_leader_and_snapshot_agree_with_the_stock_core():
             assert (a is None) == (b is None)
             if a is not None:
                 assert b == pytest.approx(a, abs=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# The parts both cores share, checked on their own: expectations come from TrafficParams and the
+# scene's geometry, not from the cores.
+
+CORES = (HighwayEnvTraffic, FastTraffic)
+
+
+def _placement_rules_hold(xs, lanes, params: TrafficParams, ego_x: float) -> None:
+    """Every car inside the window, outside the start clearance, on a lane, at least
+    `min_spawn_gap_m` from the others in its lane."""
+    lo, hi = ego_x + params.window[0], ego_x + params.window[1]
+    clear_lo, clear_hi = ego_x + params.start_clearance[0], ego_x + params.start_clearance[1]
+    for x, lane in zip(xs, lanes, strict=True):
+        assert lo <= x <= hi, (x, lo, hi)
+        assert not clear_lo < x < clear_hi, (x, clear_lo, clear_hi)
+        assert lane in range(params.lanes_count)
+    for lane in range(params.lanes_count):
+        gaps = np.diff(sorted(x for x, car_lane in zip(xs, lanes, strict=True) if car_lane == lane))
+        assert np.all(gaps >= params.min_spawn_gap_m), (lane, gaps.min())
+
+
+def _slot_rules_hold(slots, params: TrafficParams, ego_x: float) -> None:
+    """The placement rules, and every desired speed in the speed range."""
+    _placement_rules_hold([x for x, _, _ in slots], [lane for _, lane, _ in slots], params, ego_x)
+    for _, _, desired in slots:
+        assert params.speed_range[0] <= desired <= params.speed_range[1]
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+def test_initial_slots_fill_the_window_by_the_rules(core_cls):
+    ego_x = 200.0
+    lo, hi = PARAMS.window
+    clear_lo, clear_hi = PARAMS.start_clearance
+    behind = ahead = 0
+    for seed in range(20):
+        core = core_cls(make_road(seed), PARAMS, np.random.default_rng(seed))
+        slots = core._initial_slots(ego_x)
+        assert len(slots) == PARAMS.vehicles_count  # 30 cars, room for ~90
+        _slot_rules_hold(slots, PARAMS, ego_x)
+        behind += sum(x < ego_x for x, _, _ in slots)
+        ahead += sum(x > ego_x for x, _, _ in slots)
+    # Uniform over the window minus the clearance: 70 m behind the ego, 320 m ahead of it.
+    share_behind = (clear_lo - lo) / ((clear_lo - lo) + (hi - clear_hi))
+    assert behind / (behind + ahead) == pytest.approx(share_behind, abs=0.06)
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+def test_initial_slots_without_room_keep_the_rules_and_stop(core_cls):
+    # Window (-50, 50) around the ego, clearance (-80, 30): only [30, 50] m ahead is allowed, a
+    # 20 m stretch per lane, so at most 2 cars 12 m apart per lane, 6 in all, of the 30 asked.
+    params = TrafficParams(
+        lanes_count=3,
+        lane_width=4.0,
+        vehicles_count=30,
+        window=(-50.0, 50.0),
+        speed_range=(13.0, 21.0),
+    )
+    room_per_lane = int((50.0 - 30.0) // params.min_spawn_gap_m) + 1
+    for seed in range(10):
+        core = core_cls(make_road(seed), params, np.random.default_rng(seed))
+        slots = core._initial_slots(200.0)
+        assert 0 < len(slots) <= room_per_lane * params.lanes_count
+        _slot_rules_hold(slots, params, 200.0)
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+def test_populate_puts_the_traffic_on_the_initial_slots(core_cls):
+    road = make_road(7)
+    ego = make_ego(road, speed=20.0)
+    core = core_cls(road, PARAMS, np.random.default_rng(7))
+    core.populate(ego)
+    snap = core.snapshot()
+    assert len(snap.x) == PARAMS.vehicles_count
+    np.testing.assert_array_equal(snap.y % PARAMS.lane_width, 0.0)  # on the lane centres
+    _placement_rules_hold(snap.x, snap.y / PARAMS.lane_width, PARAMS, 200.0)
+    # Cars ahead start at their desired speed; none faster than the speed range allows.
+    assert np.all(snap.speed[snap.x > 200.0] >= PARAMS.speed_range[0])
+    assert np.all(snap.speed <= PARAMS.speed_range[1])
+
+
+def _populated(core_cls, seed: int = 0):
+    road = make_road(seed)
+    ego = make_ego(road, speed=20.0)
+    core = core_cls(road, PARAMS, np.random.default_rng(seed))
+    core.populate(ego)
+    return core, float(ego.position[0])
+
+
+def _wall(edge: float, lanes) -> list[tuple[float, int, float, float]]:
+    """Stopped cars every 10 m over [edge - 45, edge + 15]: every x of the 30 m spawn band at
+    `edge` is within 5 m of one of them, closer than the 12 m spawn gap."""
+    return [(edge + dx, lane, 0.0, 0.0) for lane in lanes for dx in np.arange(-45.0, 16.0, 10.0)]
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+@pytest.mark.parametrize("ahead", [True, False])
+def test_respawn_slot_is_in_the_band_at_the_far_edge(core_cls, ahead):
+    core, ego_x = _populated(core_cls)
+    core.place([])  # an empty road: every lane has room
+    edge = ego_x + (PARAMS.window[1] if ahead else PARAMS.window[0])
+    band = (edge - PARAMS.spawn_band_m, edge) if ahead else (edge, edge + PARAMS.spawn_band_m)
+    lanes = set()
+    for _ in range(60):
+        x, lane = core._respawn_slot(ego_x, ahead)
+        assert band[0] <= x <= band[1], (x, band)
+        lanes.add(lane)
+    assert lanes == {0, 1, 2}
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+def test_respawn_slot_keeps_the_spawn_gap(core_cls):
+    core, ego_x = _populated(core_cls)
+    edge = ego_x + PARAMS.window[1]
+    parked = edge - 15.0  # lane 2: one car in the middle of the band
+    core.place([*_wall(edge, lanes=(0, 1)), (parked, 2, 0.0, 0.0)])
+    found = 0
+    draws = 300
+    for _ in range(draws):
+        slot = core._respawn_slot(ego_x, ahead=True)
+        if slot is None:
+            continue
+        found += 1
+        x, lane = slot
+        assert lane == 2 and abs(x - parked) >= PARAMS.min_spawn_gap_m, slot
+    # An offset uniform over the 30 m band misses the parked car by 12 m on 6 m of it: 20%.
+    free_share = 2 * (PARAMS.spawn_band_m / 2 - PARAMS.min_spawn_gap_m) / PARAMS.spawn_band_m
+    assert found / draws == pytest.approx(free_share, abs=0.07)
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+@pytest.mark.parametrize("ahead", [True, False])
+def test_respawn_slot_is_none_when_every_lane_is_full_there(core_cls, ahead):
+    core, ego_x = _populated(core_cls)
+    edge = ego_x + (PARAMS.window[1] if ahead else PARAMS.window[0])
+    core.place(_wall(edge if ahead else edge + PARAMS.spawn_band_m, lanes=(0, 1, 2)))
+    assert all(core._respawn_slot(ego_x, ahead) is None for _ in range(50))
+
+
+def _traffic_ids(core) -> tuple[list, list | None]:
+    """Identities of the traffic vehicles (the row uids, or the objects' ids) in snapshot
+    order, and the objects, which the caller keeps so that no id is reused meanwhile."""
+    if isinstance(core, FastTraffic):
+        return core.uid[1:].tolist(), None
+    vehicles = list(core.traffic)
+    return [id(v) for v in vehicles], vehicles
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+def test_recycling_keeps_the_count_and_the_window_over_a_lap(core_cls):
+    """A 1.5 km drive: after every step the traffic is inside the window around the ego, a car
+    that left it re-enters in the spawn band at an edge, and the count is vehicles_count (a
+    car waits off the road for at most a second when its respawn band is full)."""
+    core, start = _populated(core_cls, seed=3)
+    lo, hi = PARAMS.window
+    band = PARAMS.spawn_band_m
+    known, _kept = _traffic_ids(core)
+    short_for = longest_short = full_steps = steps = entered = 0
+    while core.ego.position[0] < start + 1500.0:
+        core.step(DT)
+        steps += 1
+        ego_x = float(core.ego.position[0])
+        rel = core.snapshot().x - ego_x
+        assert rel.min() >= lo and rel.max() <= hi, steps
+        ids, kept = _traffic_ids(core)
+        before = set(known)
+        new = [r for r, i in zip(rel, ids, strict=True) if i not in before]
+        for r in new:  # entered this step, not moved yet: in the band at one edge
+            assert hi - band <= r <= hi or lo <= r <= lo + band, r
+        entered += len(new)
+        known, _kept = ids, kept
+        assert len(ids) <= PARAMS.vehicles_count
+        short_for = short_for + 1 if len(ids) < PARAMS.vehicles_count else 0
+        longest_short = max(longest_short, short_for)
+        full_steps += len(ids) == PARAMS.vehicles_count
+    assert entered > PARAMS.vehicles_count  # the lap recycled more cars than the window holds
+    assert longest_short <= 15  # simulated steps (1 s), not wall time
+    assert full_steps >= 0.95 * steps
+
+
+@pytest.mark.parametrize("core_cls", CORES)
+def test_an_overlapping_pair_is_reported_once_at_its_midpoint(core_cls):
+    core, ego_x = _populated(core_cls)
+    # Two stopped cars 3 m apart in lane 0 (5 m long: they overlap), a third one far from them.
+    core.place([(270.0, 0, 0.0, 0.0), (273.0, 0, 0.0, 0.0), (320.0, 2, 15.0, 15.0)])
+    events = core.step(DT)
+    assert events.ego_collisions == 0
+    assert events.traffic_collision_x == [pytest.approx((270.0 + 273.0) / 2, abs=0.1)]
+    # Both crashed cars were ahead of the ego: they re-enter behind it, in the rear band.
+    rel = np.sort(core.snapshot().x - float(core.ego.position[0]))
+    assert len(rel) == 3
+    lo = PARAMS.window[0]
+    assert np.all((rel[:2] >= lo) & (rel[:2] <= lo + PARAMS.spawn_band_m)), rel
+    # Two cars 20 m apart do not touch: no report.
+    core.place([(270.0, 0, 0.0, 0.0), (290.0, 0, 0.0, 0.0)])
+    assert core.step(DT).traffic_collision_x == []
 
 
 def _env_run(core: str, decisions: int, density: float | None, render: bool = False):
@@ -264,6 +484,9 @@ def _env_run(core: str, decisions: int, density: float | None, render: bool = Fa
     [(None, 25), (0.0, 10), (50.0, 6)],  # the default; no traffic; full window (no room)
 )
 def test_env_with_fast_core_matches_the_stock_core(density, decisions):
+    """The whole env on either core. Shared by both sides: the env itself (observation, reward,
+    rule filter), the initial and respawn slots (base class) and the recycling rule; the
+    crowded case's "no room" drops go through the shared `_respawn_slot` too."""
     _, stock, stock_frame = _env_run("highway_env", decisions, density, render=True)
     env, fast, frame = _env_run("fast", decisions, density, render=True)
     assert len(fast) == len(stock)
