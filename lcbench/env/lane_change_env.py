@@ -30,6 +30,20 @@ EGO_START_X = 200.0
 ROAD_MARGIN_M = 200.0
 
 
+def chain_collisions(
+    collision_x: list[float],
+    ego_x: float,
+    since_change_s: float,
+    zone: tuple[float, float],
+    window_s: float,
+) -> int:
+    """Traffic collisions that count as set off by the ego: within `window_s` of its last
+    executed lane change and at x - ego_x inside `zone` (both bounds included)."""
+    if since_change_s > window_s:
+        return 0
+    return sum(zone[0] <= x - ego_x <= zone[1] for x in collision_x)
+
+
 def traffic_core_class(name: str) -> type[TrafficCore]:
     if name == "highway_env":
         return HighwayEnvTraffic
@@ -254,12 +268,14 @@ class LaneChangeEnv(AbstractEnv):
             steps += 1
             self.time += self.dt
             collisions += events.ego_collisions
-            if (
-                events.traffic_collision_x
-                and self.time - self.last_change_time <= c["chain_window_s"]
-            ):
-                ego_x = float(ego.position[0])
-                chain += sum(chain_lo <= x - ego_x <= chain_hi for x in events.traffic_collision_x)
+            if events.traffic_collision_x:
+                chain += chain_collisions(
+                    events.traffic_collision_x,
+                    float(ego.position[0]),
+                    self.time - self.last_change_time,
+                    (chain_lo, chain_hi),
+                    c["chain_window_s"],
+                )
             if self.frame_callback is not None:
                 self.frame_callback()
             if collisions and c["collision_terminates"]:

@@ -1,0 +1,370 @@
+"""The paper's rules in the environment, each against an expectation worked out here.
+
+Scenes are placed by hand (the ego and the cars at chosen gaps, lanes and speeds); speeds are
+measured from the ego's own positions step by step, never read from the env's info.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lcbench.env import LaneChangeEnv
+from lcbench.env.lane_change_env import chain_collisions
+
+MPH = 0.44704  # m/s per mile per hour, written out again on purpose
+DT = 1.0 / 15.0
+KEEP, RIGHT, LEFT = 0, 1, 2
+EGO_X = 200.0
+
+
+def make(**config) -> LaneChangeEnv:
+    env = LaneChangeEnv(config={"lap_length_m": 400.0, **config})
+    env.reset(seed=0)
+    return env
+
+
+def scene(env: LaneChangeEnv, ego_lane: int, ego_speed: float, cars=()) -> None:
+    """The ego at (x = 200, lane, speed), cars at (dx, lane, speed): nothing else on the road."""
+    ego = env.vehicle
+    ego.position = np.array([EGO_X, ego_lane * 4.0])
+    ego.heading = 0.0
+    ego.speed = ego_speed
+    ego.target_lane_index = ("0", "1", ego_lane)
+    ego.on_state_update()
+    env.traffic.place([(EGO_X + dx, lane, speed, speed) for dx, lane, speed in cars])
+    env._observation = env._observe()
+
+
+class Recorder:
+    """The ego's (x, y, speed) after every simulation step of the next decision period."""
+
+    def __init__(self, env: LaneChangeEnv) -> None:
+        self.env = env
+        self.start_x = float(env.vehicle.position[0])
+        self.x: list[float] = []
+        self.y: list[float] = []
+        self.speed: list[float] = []
+        env.frame_callback = self._record
+
+    def _record(self) -> None:
+        ego = self.env.vehicle
+        self.x.append(float(ego.position[0]))
+        self.y.append(float(ego.position[1]))
+        self.speed.append(float(ego.speed))
+
+    @property
+    def mean_mph(self) -> float:
+        return (self.x[-1] - self.start_x) / (len(self.x) * DT) / MPH
+
+
+def step(env, action, **scene_kwargs):
+    scene(env, **scene_kwargs)
+    rec = Recorder(env)
+    _, reward, terminated, truncated, info = env.step(action)
+    return rec, reward, info
+
+
+# --------------------------------------------------------------------------- decision timing
+@pytest.mark.parametrize("interval, steps", [(1.0, 15), (0.6, 9), (2.0, 30)])
+def test_a_straight_drive_lasts_the_minimum_interval(interval, steps):
+    env = make(decision_min_interval_s=interval)
+    rec, _, info = step(env, KEEP, ego_lane=1, ego_speed=20.0)
+    assert len(rec.x) == steps
+    assert info["period_s"] == pytest.approx(steps * DT)
+
+
+def test_a_lane_change_lasts_until_the_ego_is_settled_in_the_target_lane():
+    env = make()
+    rec, _, info = step(env, RIGHT, ego_lane=1, ego_speed=20.0, cars=[(40.0, 1, 20.0)])
+    off = [abs(y - 8.0) for y in rec.y]
+    settled = [k for k in range(15, len(off) + 1) if off[k - 1] < 0.3]
+    assert settled and len(rec.x) == settled[0]  # the first step >= 1 s within 0.3 m
+    assert off[-2] >= 0.3 > off[-1]
+    assert len(rec.x) > 15 and info["period_s"] == pytest.approx(len(rec.x) * DT)
+
+
+def test_a_settle_offset_of_zero_hits_the_maximum_period():
+    env = make(settle_offset_m=1e-9, max_decision_period_s=2.0)
+    rec, _, info = step(env, RIGHT, ego_lane=1, ego_speed=20.0, cars=[(40.0, 1, 20.0)])
+    assert len(rec.x) == 30 and info["period_s"] == pytest.approx(2.0)
+
+
+def test_about_one_decision_per_second_over_a_lap():
+    env = LaneChangeEnv(config={"lap_length_m": 3000.0})
+    env.reset(seed=4)
+    done, info, decisions = False, {}, 0
+    while not done:
+        _, _, terminated, truncated, info = env.step(KEEP)
+        decisions += 1
+        done = terminated or truncated
+    # Every keep-lane period is 1 s except the last, cut short where the lap ends.
+    assert decisions == math.ceil(info["time_s"] - 1e-9) == info["episode_decisions"]
+    assert info["time_s"] > 100  # a real lap: the ego did not race through it
+
+    env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    done, decisions = False, 0
+    while not done:
+        _, _, terminated, truncated, info = env.step(int(rng.integers(3)))
+        decisions += 1
+        done = terminated or truncated
+    assert 1.0 <= info["time_s"] / decisions < 1.3  # lane changes last a little longer
+
+
+# --------------------------------------------------------------------------- the ego's speed rule
+def test_the_ego_starts_slow_in_the_middle_lane():
+    env = LaneChangeEnv(config={"lap_length_m": 400.0})
+    obs, info = env.reset(seed=0)
+    assert env.vehicle.speed == 5.0 and env.vehicle.position[1] == 4.0
+    assert info["lane"] == 1 and info["distance_m"] == 0.0
+    assert obs["ego"][0] == pytest.approx(5.0 / MPH / 50.0)
+
+
+def test_the_ego_speeds_up_at_5_m_s2_on_an_empty_road():
+    env = make()
+    rec, _, _ = step(env, KEEP, ego_lane=1, ego_speed=15.0)
+    np.testing.assert_allclose(rec.speed, 15.0 + 5.0 * DT * np.arange(1, 16), atol=1e-9)
+
+
+def test_the_ego_holds_49_5_mph_and_never_exceeds_it():
+    env = make()
+    target = 49.5 * MPH
+    rec, _, _ = step(env, KEEP, ego_lane=1, ego_speed=21.5)
+    assert rec.speed[0] == pytest.approx(21.5 + 5.0 * DT)
+    assert rec.speed[1] == pytest.approx(target, abs=1e-12)  # 21.83 + 0.33 would overshoot
+    assert rec.speed[-1] == pytest.approx(target, abs=1e-12)
+    assert max(rec.speed) <= target + 1e-12
+
+
+@pytest.mark.parametrize(
+    "centre_gap, lead_speed, brakes",
+    [
+        (24.0, 15.0, True),  # 19 m bumper to bumper, slower: brake
+        (26.0, 15.0, False),  # 21 m: outside the follow distance
+        (14.0, 25.0, True),  # 9 m, faster: under half the follow distance, brake anyway
+        (16.0, 25.0, False),  # 11 m, faster: no reason to brake
+    ],
+)
+def test_the_ego_slows_down_within_the_follow_distance(centre_gap, lead_speed, brakes):
+    env = make()
+    rec, _, _ = step(env, KEEP, ego_lane=1, ego_speed=20.0, cars=[(centre_gap, 1, lead_speed)])
+    expected = 20.0 - 5.0 * DT if brakes else 20.0 + 5.0 * DT
+    assert rec.speed[0] == pytest.approx(expected)
+
+
+def test_the_ego_brakes_at_5_m_s2_behind_a_slow_car():
+    env = make()
+    rec, _, _ = step(env, KEEP, ego_lane=1, ego_speed=20.0, cars=[(21.0, 1, 12.0)])
+    assert rec.speed[0] == pytest.approx(20.0 - 5.0 * DT)
+    assert rec.speed[1] == pytest.approx(20.0 - 10.0 * DT)
+
+
+def test_a_slow_car_in_the_target_lane_slows_the_ego_during_a_change():
+    env = make()
+    # The change is legal (a car ahead in the ego's lane), the target lane has a slow car
+    # 20 m ahead (15 m bumper to bumper): the ego brakes from the first step.
+    rec, _, info = step(
+        env, RIGHT, ego_lane=1, ego_speed=20.0, cars=[(45.0, 1, 20.0), (20.0, 2, 10.0)]
+    )
+    assert info["lane_changed"]
+    assert rec.speed[0] == pytest.approx(20.0 - 5.0 * DT)
+
+
+# --------------------------------------------------------------------------- reward
+PAPER_REWARD = {
+    "r_co": -10.0,
+    "r_ch1": -5.0,
+    "r_ch2": -3.0,
+    "r_ch3": -1.0,
+    "lambda_v": 0.04,
+    "v_ref_mph": 25.0,
+    "r_chain": 0.0,
+    "penalize_illegal": True,
+    "penalize_invalid": True,
+    "charge_vetoed_requests": False,
+}
+VARIANTS = {
+    "paper": {},
+    "original_code": {"r_co": -20.0, "charge_vetoed_requests": True},
+    "chain_collision": {"r_chain": -20.0},
+    "no_lane_change_cost": {"r_ch3": 0.0},
+    "speed_only": {"r_ch3": 0.0, "penalize_illegal": False, "penalize_invalid": False},
+    "heavy_collision": {"r_co": -50.0},
+}
+
+
+def speed_term(p: dict, mph: float) -> float:
+    return p["lambda_v"] * (mph - p["v_ref_mph"])
+
+
+def test_the_speed_term_of_a_driven_period():
+    # 15 -> 20 m/s over 15 steps of 1/15 s: the positions advance by the speed before each
+    # step, so the mean speed is 15 + 5 * 7/15 = 17.333 m/s = 38.774 MPH.
+    env = make()
+    rec, reward, _ = step(env, KEEP, ego_lane=1, ego_speed=15.0)
+    mph = (260.0 / 15.0) / MPH
+    assert rec.mean_mph == pytest.approx(mph)
+    assert reward == pytest.approx(0.04 * (mph - 25.0))  # 0.5509
+
+
+def test_cruising_at_the_target_speed_earns_0_98():
+    env = make()
+    _, reward, _ = step(env, KEEP, ego_lane=1, ego_speed=49.5 * MPH)
+    assert reward == pytest.approx(0.04 * (49.5 - 25.0))
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_every_reward_case_of_every_variant(variant):
+    p = {**PAPER_REWARD, **VARIANTS[variant]}
+
+    # Normal drive.
+    env = make(reward=variant)
+    rec, reward, _ = step(env, KEEP, ego_lane=1, ego_speed=15.0)
+    assert reward == pytest.approx(speed_term(p, rec.mean_mph))
+
+    # A collision: the car 12 m ahead barely moves and the ego does not brake.
+    env = make(reward=variant, ego_follow_distance_m=0.0)
+    _, reward, info = step(env, KEEP, ego_lane=1, ego_speed=22.0, cars=[(12.0, 1, 0.5)])
+    assert info["collisions"] >= 1 and reward == pytest.approx(p["r_co"])
+
+    # Illegal: left from the leftmost lane; the ego stays.
+    env = make(reward=variant)
+    rec, reward, info = step(env, LEFT, ego_lane=0, ego_speed=15.0, cars=[(40.0, 0, 15.0)])
+    assert info["illegal_lane_change"] and not info["lane_changed"]
+    expected = p["r_ch1"] if p["penalize_illegal"] else speed_term(p, rec.mean_mph)
+    assert reward == pytest.approx(expected)
+
+    # Invalid: a change with nothing ahead; it is still executed.
+    env = make(reward=variant)
+    rec, reward, info = step(env, RIGHT, ego_lane=1, ego_speed=15.0)
+    assert info["invalid_lane_change"] and info["lane_changed"]
+    expected = p["r_ch2"] if p["penalize_invalid"] else speed_term(p, rec.mean_mph) + p["r_ch3"]
+    assert reward == pytest.approx(expected)
+
+    # Legal lane change behind a car.
+    env = make(reward=variant)
+    rec, reward, info = step(env, RIGHT, ego_lane=1, ego_speed=15.0, cars=[(40.0, 1, 15.0)])
+    assert info["lane_changed"] and not info["invalid_lane_change"]
+    assert reward == pytest.approx(speed_term(p, rec.mean_mph) + p["r_ch3"])
+
+    # A change the rule filter cancels (a car alongside in the target lane).
+    env = make(reward=variant, rules={"enabled": True})
+    cars = [(40.0, 1, 15.0), (2.0, 0, 15.0)]
+    rec, reward, info = step(env, LEFT, ego_lane=1, ego_speed=15.0, cars=cars)
+    assert info["rule_vetoed"] and not info["lane_changed"]
+    charged = p["r_ch3"] if p["charge_vetoed_requests"] else 0.0
+    assert reward == pytest.approx(speed_term(p, rec.mean_mph) + charged)
+
+
+def test_a_chain_collision_costs_r_chain_per_collision():
+    for variant, r_chain in (("chain_collision", -20.0), ("paper", 0.0)):
+        env = make(reward=variant)
+        cars = [(40.0, 1, 15.0), (-30.0, 2, 20.0), (-27.0, 2, 12.0)]  # two cars touching
+        rec, reward, info = step(env, RIGHT, ego_lane=1, ego_speed=15.0, cars=cars)
+        assert info["lane_changed"] and info["chain_collisions"] == 1
+        assert reward == pytest.approx(speed_term(PAPER_REWARD, rec.mean_mph) - 1.0 + r_chain)
+
+
+def test_reward_overrides_are_applied():
+    overrides = {"r_ch3": -2.5, "lambda_v": 0.1, "v_ref_mph": 30.0, "r_co": -7.0}
+    env = make(reward_overrides=overrides)
+    rec, reward, _ = step(env, RIGHT, ego_lane=1, ego_speed=15.0, cars=[(40.0, 1, 15.0)])
+    assert reward == pytest.approx(0.1 * (rec.mean_mph - 30.0) - 2.5)
+    env = make(reward_overrides=overrides, ego_follow_distance_m=0.0)
+    _, reward, _ = step(env, KEEP, ego_lane=1, ego_speed=22.0, cars=[(12.0, 1, 0.5)])
+    assert reward == pytest.approx(-7.0)
+    env = make(reward_overrides={"penalize_invalid": False})
+    rec, reward, _ = step(env, RIGHT, ego_lane=1, ego_speed=15.0)
+    assert reward == pytest.approx(0.04 * (rec.mean_mph - 25.0) - 1.0)
+    env = make(reward="speed_only", reward_overrides={"penalize_illegal": True, "r_ch1": -4.0})
+    _, reward, _ = step(env, LEFT, ego_lane=0, ego_speed=15.0, cars=[(40.0, 0, 15.0)])
+    assert reward == pytest.approx(-4.0)
+
+
+# --------------------------------------------------------------------------- the invalid window
+@pytest.mark.parametrize(
+    "gap, invalid",
+    [
+        (54.0, False),  # rows 0..3 of the ego's column
+        (58.0, False),  # rows -2..1: its rear still in rows 0..1
+        (61.9, False),  # rows -3..0: the last gap that reaches row 0
+        (62.5, True),  # rows -4..-1: off the grid, nothing ahead in rows 0..27
+        (0.5, False),  # row 27..30: alongside, row 27 is ahead
+        (-3.0, True),  # rows 28..31, behind the anchor: nothing ahead
+    ],
+)
+def test_a_change_is_invalid_when_rows_0_to_27_of_the_ego_lane_are_empty(gap, invalid):
+    env = make()
+    _, _, info = step(env, RIGHT, ego_lane=1, ego_speed=15.0, cars=[(gap, 1, 15.0)])
+    assert info["invalid_lane_change"] == invalid
+
+
+def test_a_car_in_another_lane_does_not_make_a_change_valid():
+    env = make()
+    _, _, info = step(env, RIGHT, ego_lane=1, ego_speed=15.0, cars=[(30.0, 0, 15.0)])
+    assert info["invalid_lane_change"]
+
+
+# --------------------------------------------------------------------------- chain collisions
+@pytest.mark.parametrize(
+    "dx, since, expected",
+    [
+        (-100.0, 1.0, 1),
+        (-100.5, 1.0, 0),
+        (20.0, 1.0, 1),
+        (20.5, 1.0, 0),
+        (-50.0, 5.0, 1),
+        (-50.0, 5.01, 0),
+        (-50.0, math.inf, 0),  # no lane change yet this lap
+    ],
+)
+def test_chain_collision_zone_and_window_boundaries(dx, since, expected):
+    assert chain_collisions([500.0 + dx], 500.0, since, (-100.0, 20.0), 5.0) == expected
+
+
+def test_chain_collisions_count_each_colliding_pair():
+    xs = [400.0, 450.0, 600.0, 530.0]  # dx = -100, -50, +100, +30 from 500
+    assert chain_collisions(xs, 500.0, 0.5, (-100.0, 20.0), 5.0) == 2
+
+
+def test_the_env_counts_a_chain_collision_only_after_its_own_lane_change():
+    env = make()
+    cars = [(40.0, 1, 15.0), (-30.0, 2, 20.0), (-27.0, 2, 12.0)]
+    _, _, info = step(env, KEEP, ego_lane=1, ego_speed=15.0, cars=cars)
+    assert info["chain_collisions"] == 0
+    env = make(chain_window_s=0.0)
+    _, _, info = step(env, RIGHT, ego_lane=1, ego_speed=15.0, cars=cars)
+    assert info["lane_changed"] and info["chain_collisions"] == 0  # the crash comes after 0 s
+
+
+# --------------------------------------------------------------------------- traffic
+@pytest.mark.parametrize(
+    "density, window, count",
+    [(10.0, [-150.0, 350.0], 15), (20.0, [-150.0, 350.0], 30), (10.0, [-100.0, 300.0], 12)],
+)
+def test_density_is_vehicles_per_km_per_lane_in_the_window(density, window, count):
+    env = make(traffic_density=density, traffic_window_m=window)
+    assert env.traffic.params.vehicles_count == count
+    assert len(env.traffic.snapshot().x) == count
+
+
+@pytest.mark.parametrize("core", ["fast", "highway_env"])
+def test_traffic_stays_in_the_window_with_desired_speeds_in_range(core):
+    env = LaneChangeEnv(config={"lap_length_m": 1500.0, "traffic_core": core})
+    env.reset(seed=2)
+    rng = np.random.default_rng(1)
+    done = False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(3)))
+        done = terminated or truncated
+        x = env.traffic.snapshot().x - env.vehicle.position[0]
+        assert np.all((x >= -150.0) & (x <= 350.0))
+    if core == "fast":
+        desired = env.traffic.tv[1:]
+    else:
+        desired = np.array([v.target_speed for v in env.traffic.traffic])
+    assert np.all((desired >= 13.0) & (desired <= 21.0))
+    assert desired.std() > 0.5  # drawn, not one value
