@@ -84,17 +84,20 @@ def to_container(cfg: DictConfig) -> dict:
     return container
 
 
-def precheck(argv: list[str], config_name: str) -> None:
-    """Compose and validate a single run's config before Hydra starts the job, so a typo or a
-    bad group option gives one line instead of Hydra's multi-line report."""
+def precheck(
+    argv: list[str], config_name: str, check: Callable[[DictConfig], object] = None
+) -> None:
+    """Compose `config_name` with the command line's overrides and check it before Hydra
+    starts the job, so a typo, a bad group option or a bad value gives one line and exit
+    status 2 instead of Hydra's multi-line report. `check` defaults to the run schema's."""
     if any(a.startswith("-") for a in argv):
         return  # --multirun sweeps, --help, --cfg ...: Hydra handles them (and reports a point)
     overrides = [a for a in argv if not a.startswith(("hydra.", "hydra/", "+hydra", "~hydra"))]
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-            to_container(compose(config_name, overrides=overrides))
-    except (HydraException, OmegaConfBaseException, ConfigError, ValueError) as exc:
+            (check or to_container)(compose(config_name, overrides=overrides))
+    except (HydraException, OmegaConfBaseException, ConfigError, ValueError, BadInput) as exc:
         fail(exc)
     finally:
         GlobalHydra.instance().clear()

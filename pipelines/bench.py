@@ -23,11 +23,10 @@ from dataclasses import dataclass, field
 from hydra import compose, initialize
 from hydra.core.config_store import ConfigStore
 from hydra.core.global_hydra import GlobalHydra
-from hydra.errors import HydraException
 from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
 from lcbench import bench
+from pipelines._common import precheck
 
 
 @dataclass
@@ -74,12 +73,9 @@ def run(c: BenchConfig, out=print) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    try:
-        config = load_config(sys.argv[1:] if argv is None else argv)
-    except (HydraException, OmegaConfBaseException, ValueError) as error:
-        print(f"bench: bad override: {str(error).splitlines()[0]}", file=sys.stderr)
-        sys.exit(2)
-    run(config, out=lambda text: print(text, flush=True))
+    argv = sys.argv[1:] if argv is None else argv
+    precheck(argv, "bench_schema", OmegaConf.to_object)
+    run(load_config(argv), out=lambda text: print(text, flush=True))
 
 
 if __name__ == "__main__":

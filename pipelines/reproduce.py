@@ -19,6 +19,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from lcbench.report.build import ReportConfig
+from pipelines._common import BadInput, precheck
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = sorted(p.stem for p in (REPO_ROOT / "conf" / "experiment").glob("*.yaml"))
@@ -44,17 +45,17 @@ def check(cfg: ReproduceConfig) -> None:
     unknown = [name for name in cfg.experiments if name not in EXPERIMENTS]
     if unknown or not cfg.experiments:
         bad = unknown[0] if unknown else "(none)"
-        raise SystemExit(
-            f"lcbench-reproduce: error: experiments: unknown {bad!r}; "
-            f"allowed: {', '.join(EXPERIMENTS)}"
-        )
+        raise BadInput(f"experiments: unknown {bad!r}; allowed: {', '.join(EXPERIMENTS)}")
     if cfg.launcher not in LAUNCHERS:
-        raise SystemExit(
-            f"lcbench-reproduce: error: launcher: unknown {cfg.launcher!r}; "
-            f"allowed: {', '.join(LAUNCHERS)}"
-        )
+        raise BadInput(f"launcher: unknown {cfg.launcher!r}; allowed: {', '.join(LAUNCHERS)}")
     if cfg.jobs < 1 and cfg.jobs != -1:
-        raise SystemExit(f"lcbench-reproduce: error: jobs: must be >= 1 or -1, got {cfg.jobs}")
+        raise BadInput(f"jobs: must be >= 1 or -1, got {cfg.jobs}")
+
+
+def typed(cfg) -> ReproduceConfig:
+    reproduce_cfg: ReproduceConfig = OmegaConf.to_object(cfg)
+    check(reproduce_cfg)
+    return reproduce_cfg
 
 
 def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
@@ -75,9 +76,8 @@ def run_stage(name: str, command: list[str]) -> tuple[int, float]:
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="reproduce")
-def main(raw) -> None:
-    cfg: ReproduceConfig = OmegaConf.to_object(raw)
-    check(cfg)
+def _hydra_main(raw) -> None:
+    cfg = typed(raw)
     timings: dict[str, dict] = {}
     failed = []
     total_start = time.perf_counter()
@@ -107,6 +107,11 @@ def main(raw) -> None:
     if failed:
         print(f"lcbench-reproduce: failed stages: {', '.join(failed)}", file=sys.stderr)
         sys.exit(1)
+
+
+def main() -> None:
+    precheck(sys.argv[1:], "reproduce", typed)
+    _hydra_main()
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import pandas as pd
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
+from lcbench.config import ConfigError
 from lcbench.report import figures, lap
 from lcbench.report.compute import INTRO as COMPUTE_INTRO
 from lcbench.report.compute import compute_display, compute_markdown, compute_table
@@ -78,6 +79,27 @@ class ReportConfig:
     log_to_mlflow: bool = True
     report_mlflow_experiment: str = "lcbench"
     progress: bool = True
+
+
+def check_report_config(cfg: ReportConfig) -> None:
+    """Refuse values a type cannot rule out, one line naming the key (before MLflow is read)."""
+
+    def need(ok: bool, key: str, value, why: str) -> None:
+        if not ok:
+            raise ConfigError(f"{key}={value!r}: {why}")
+
+    boot, gif = cfg.bootstrap, cfg.gif
+    need(0 < boot.confidence < 1, "bootstrap.confidence", boot.confidence, "must be in (0, 1)")
+    need(boot.n_resamples >= 1, "bootstrap.n_resamples", boot.n_resamples, "must be >= 1")
+    need(gif.seconds > 0, "gif.seconds", gif.seconds, "must be > 0")
+    need(gif.fps > 0, "gif.fps", gif.fps, "must be > 0")
+    need(gif.method in METHODS, "gif.method", gif.method, f"expected one of {METHODS}")
+    need(
+        cfg.train_episodes_in_figure >= 1,
+        "train_episodes_in_figure",
+        cfg.train_episodes_in_figure,
+        "must be >= 1",
+    )
 
 
 @dataclass
@@ -389,4 +411,11 @@ def build_report(cfg: ReportConfig) -> ReportResult:
     return ReportResult(out, files, ptable, atable, comparison, ctable, gif_note, rid, data)
 
 
-__all__ = ["ReportConfig", "GifConfig", "ReportResult", "build_report", "METRICS"]
+__all__ = [
+    "ReportConfig",
+    "GifConfig",
+    "ReportResult",
+    "build_report",
+    "check_report_config",
+    "METRICS",
+]
