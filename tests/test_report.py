@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 from conftest import REPO, free_port
@@ -54,26 +55,33 @@ def _tags(method, reward, rules, seed, stage, experiment, train_run_id=None):
     return tags
 
 
-# Known per-seed test values. dqn: speed 40+s, 30+s lane changes, 8-s collision episodes (one
-# collision each) -> safety (2+s)/10, collisions/100 km = (8-s)/50 km*100. rule_dqn: speed 45+s,
-# 8+s lane changes, 2-s collision episodes -> safety (8+s)/10. rules_only: 44, 5, safety 1.
+# Known per-seed test values, each episode different: the per-episode offsets sum to zero, so a
+# seed's mean is its base value while its first (+3), last (-1), max (+4), min (-4) and median
+# (-0.5) are not. dqn: speed 40+s, 30+s lane changes, 8-s collision episodes (the first one with
+# two collisions) -> safety (2+s)/10, collisions/100 km = (9-s)/50 km*100. rule_dqn: speed 45+s,
+# 8+s lane changes, 2-s collision episodes (one each) -> safety (8+s)/10. rules_only: 44, 5,
+# safety 1. Distances 5000 m + 100 m x offset: 50 km per run.
+OFFSETS = (3, -1, -2, 4, -4, 0, 1, -3, 3, -1)
 KNOWN = {
     "dqn": {"speed": lambda s: 40 + s, "lanes": lambda s: 30 + s, "crash_eps": lambda s: 8 - s},
     "rule_dqn": {"speed": lambda s: 45 + s, "lanes": lambda s: 8 + s, "crash_eps": lambda s: 2 - s},
     "rules_only": {"speed": lambda s: 44, "lanes": lambda s: 5, "crash_eps": lambda s: 0},
 }
+RESUMED_LANE_CHANGES = 8.0  # rule_dqn seed 0's test episode 0, logged again after a resume
 
 
 def _test_metrics(method, seed, chain=0.0):
     k = KNOWN[method]
     crashes = [1 if ep < k["crash_eps"](seed) else 0 for ep in range(N_TEST)]
+    if method == "dqn":
+        crashes[0] = 2
     return {
-        "test/avg_speed_mph": [k["speed"](seed)] * N_TEST,
-        "test/lane_changes": [k["lanes"](seed)] * N_TEST,
+        "test/avg_speed_mph": [k["speed"](seed) + o for o in OFFSETS],
+        "test/lane_changes": [k["lanes"](seed) + o for o in OFFSETS],
         "test/collisions": crashes,
-        "test/chain_collisions": [chain] * N_TEST,
-        "test/distance_m": [EPISODE_M] * N_TEST,
-        "test/return": [10.0] * N_TEST,
+        "test/chain_collisions": [chain * (1 + o / 10) for o in OFFSETS],
+        "test/distance_m": [EPISODE_M + 100.0 * o for o in OFFSETS],
+        "test/return": [10.0 + o for o in OFFSETS],
     }
 
 
@@ -176,7 +184,7 @@ def store(tmp_path_factory):
         "attributes.status = 'FINISHED'",
     )[0].info.run_id
     client.log_batch(rid, metrics=[Metric("test/lane_changes", 500.0, 500, 0)])
-    client.log_batch(rid, metrics=[Metric("test/lane_changes", 8.0, 5_000, 0)])
+    client.log_batch(rid, metrics=[Metric("test/lane_changes", RESUMED_LANE_CHANGES, 5_000, 0)])
     # Reward ablation: chain_collision with chain collisions 0.5 (on) / 2.0 (off) per episode.
     # Its `paper` variant is absent, as when the sweep skips configs paper_table FINISHED.
     for reward in ("chain_collision",):
@@ -209,6 +217,38 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+def _by_hand(method, seed, chain=0.0):
+    """One test run reduced by hand from the episodes the fixture logged: the mean over episodes
+    of speed, lane changes and chain collisions, the share of episodes without a collision, and
+    all collisions over all kilometres driven, per 100 km."""
+    m = _test_metrics(method, seed, chain)
+    lanes = list(m["test/lane_changes"])
+    if (method, seed) == ("rule_dqn", 0):
+        lanes[0] = RESUMED_LANE_CHANGES  # the later of the two values logged for that step
+    coll, km = m["test/collisions"], sum(m["test/distance_m"]) / 1000.0
+    return {
+        "avg_speed_mph": sum(m["test/avg_speed_mph"]) / N_TEST,
+        "lane_changes": sum(lanes) / N_TEST,
+        "safety_rate": sum(1 for c in coll if c == 0) / N_TEST,
+        "collisions_per_100km": sum(coll) / km * 100.0,
+        "chain_collisions": sum(m["test/chain_collisions"]) / N_TEST,
+    }
+
+
+def _hand_bootstrap(values, n_resamples, seed, confidence=0.95):
+    """Percentile bootstrap of the mean: resample the values with replacement n_resamples times
+    from numpy's default_rng(seed), take each resample's mean, then the alpha/2 and 1 - alpha/2
+    quantiles of those means."""
+    values = np.asarray(values, dtype=float)
+    rng = np.random.default_rng(seed)
+    means = [
+        values[rng.integers(0, len(values), size=len(values))].mean() for _ in range(n_resamples)
+    ]
+    alpha = 1.0 - confidence
+    low, high = np.quantile(means, [alpha / 2, 1 - alpha / 2])
+    return low, high
+
+
 def test_every_file_is_written(report):
     for rel in (
         "paper_table.md",
@@ -225,6 +265,42 @@ def test_every_file_is_written(report):
     ):
         path = report.out_dir / rel
         assert path.exists() and path.stat().st_size > 0, rel
+
+
+def test_fixture_episodes_differ_so_a_reduction_other_than_the_mean_shows():
+    speed = _test_metrics("dqn", 1)["test/avg_speed_mph"]
+    mean = sum(speed) / len(speed)
+    assert mean == 41.0
+    others = (max(speed), min(speed), speed[0], speed[-1], float(np.median(speed)))
+    assert all(other != mean for other in others)
+
+
+def test_per_seed_numbers_are_the_episodes_reduced_by_hand(report):
+    rows = _rows(report.out_dir / "paper_table_per_seed.csv")
+    got = {(r["method"], int(r["seed"])): r for r in rows}
+    assert sorted(got) == [(m, s) for m in ("dqn", "rule_dqn", "rules_only") for s in SEEDS]
+    for (method, seed), row in got.items():
+        assert int(row["n_episodes"]) == N_TEST
+        for key, want in _by_hand(method, seed).items():
+            assert float(row[key]) == pytest.approx(want, rel=1e-9), (method, seed, key)
+    # a few of them written out: dqn seed 0 has 8 crash episodes, 9 collisions, 50 km
+    assert _by_hand("dqn", 0)["safety_rate"] == 0.2
+    assert _by_hand("dqn", 0)["collisions_per_100km"] == pytest.approx(18.0)
+    assert _by_hand("rule_dqn", 0)["lane_changes"] == pytest.approx(7.7)
+
+
+def test_paper_intervals_are_a_percentile_bootstrap_over_seeds(report):
+    rows = {r["method"]: r for r in _rows(report.out_dir / "paper_table.csv")}
+    for method in ("dqn", "rule_dqn"):
+        for key in ("avg_speed_mph", "lane_changes", "safety_rate", "collisions_per_100km"):
+            per_seed = [_by_hand(method, s)[key] for s in SEEDS]
+            low, high = _hand_bootstrap(per_seed, n_resamples=2000, seed=0)
+            row = rows[method]
+            assert float(row[key]) == pytest.approx(np.mean(per_seed), rel=1e-9), (method, key)
+            assert float(row[f"{key}_lo"]) == pytest.approx(low, rel=1e-9), (method, key)
+            assert float(row[f"{key}_hi"]) == pytest.approx(high, rel=1e-9), (method, key)
+    # dqn speed over seeds 40, 41, 42: a real interval, not the degenerate one
+    assert float(rows["dqn"]["avg_speed_mph_lo"]) < 41.0 < float(rows["dqn"]["avg_speed_mph_hi"])
 
 
 def test_paper_table_numbers_match_the_store(report):
@@ -246,13 +322,11 @@ def test_paper_table_numbers_match_the_store(report):
     assert float(dqn["avg_speed_mph"]) == pytest.approx(41.0)
     assert float(dqn["lane_changes"]) == pytest.approx(31.0)
     assert float(dqn["safety_rate"]) == pytest.approx(0.3)
-    assert float(dqn["collisions_per_100km"]) == pytest.approx(14.0)
+    assert float(dqn["collisions_per_100km"]) == pytest.approx(16.0)  # seeds 18, 16, 14
     assert float(rule["avg_speed_mph"]) == pytest.approx(46.0)
-    assert float(rule["lane_changes"]) == pytest.approx(9.0)  # the resumed step's later value
+    assert float(rule["lane_changes"]) == pytest.approx(8.9)  # the resumed step's later value
     assert float(rule["safety_rate"]) == pytest.approx(0.9)
     assert float(rule["collisions_per_100km"]) == pytest.approx(2.0)
-    # Interval over seeds 40, 41, 42: bounded by the extreme seeds, containing the mean.
-    assert 40.0 <= float(dqn["avg_speed_mph_lo"]) < 41.0 < float(dqn["avg_speed_mph_hi"]) <= 42
     assert float(dqn["paper_avg_speed_mph"]) == 46 and float(rule["paper_lane_changes"]) == 8.8
     ro = rows["rules_only"]
     assert float(ro["safety_rate"]) == 1.0 and float(ro["safety_rate_lo"]) == 1.0
@@ -276,7 +350,7 @@ def test_comparison_intervals(report):
     d = report.comparison.diffs
     assert report.comparison.paired and report.comparison.n == 3
     assert d["avg_speed_mph"].estimate == pytest.approx(5.0) and d["avg_speed_mph"].width == 0
-    assert d["lane_changes"].estimate == pytest.approx(-22.0)
+    assert d["lane_changes"].estimate == pytest.approx(-22.1)  # -22.3, -22, -22
     assert d["safety_rate"].excludes_zero()
 
 
@@ -330,7 +404,7 @@ def test_html_is_self_contained(report):
     assert "FALLBACK" in page and "FALLBACK" in report.gif_note
     assert "older duplicate run" in page
     # Train lane changes 60-ep+s (dqn), 50-ep+s (rule_dqn) over episodes 0..9, seeds 0..2.
-    assert "DQN 56.5 / 31.0; Rule-based DQN 46.5 / 9.0; Rules only n/a / 5.0" in page
+    assert "DQN 56.5 / 31.0; Rule-based DQN 46.5 / 8.9; Rules only n/a / 5.0" in page
     assert page.count("summaries disagree") == 1 and "test/safety_rate=0.5 vs 1" in page
 
 
@@ -388,10 +462,20 @@ def test_cli_reads_tracking_uri_from_environment(store, tmp_path):
     assert (out / "index.html").exists()
 
 
+def _one_error_line(proc) -> str:
+    """Bad input, as the README promises it: exit status 2 and one line on stderr."""
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2, proc.stderr
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("lcbench-report: error: "), lines[0]
+    return lines[0]
+
+
 def test_cli_rejects_a_misspelt_key(tmp_path):
-    proc = _cli(f"out_dir={tmp_path}", "bootstrp.seed=1")
-    assert proc.returncode != 0
-    assert "bootstrp" in proc.stderr
+    """Refused before the report reads anything: the schema's own message, and no output."""
+    line = _one_error_line(_cli(f"out_dir={tmp_path / 'out'}", "bootstrp.seed=1"))
+    assert "Key 'bootstrp' not in 'ReportConfig'" in line
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.slow
@@ -432,18 +516,16 @@ def test_report_against_a_tracking_server(mlflow_server, tmp_path):
 
 def test_cli_fails_in_one_line_without_a_store(tmp_path):
     proc = _cli(f"out_dir={tmp_path / 'out'}", f"tracking_uri=sqlite:///{tmp_path / 'none.db'}")
-    assert proc.returncode == 1
-    assert (
-        proc.stderr.strip().splitlines()[-1].startswith("report failed: TrackingError: no MLflow")
-    )
-    assert not (tmp_path / "none.db").exists()
+    line = _one_error_line(proc)
+    assert f"no MLflow store at {tmp_path / 'none.db'}" in line
+    assert not (tmp_path / "none.db").exists()  # looked for, not created
 
 
 def test_cli_fails_in_one_line_for_an_unreachable_server(tmp_path):
     port = free_port()
     proc = _cli(f"out_dir={tmp_path / 'out'}", f"tracking_uri=http://127.0.0.1:{port}")
-    assert proc.returncode == 1
-    assert "is not reachable" in proc.stderr.strip().splitlines()[-1]
+    line = _one_error_line(proc)
+    assert f"tracking server http://127.0.0.1:{port} is not reachable" in line
 
 
 def test_report_is_deterministic(store, report, tmp_path):
