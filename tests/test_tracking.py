@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import socket
-import time
+import subprocess
 
+import mlflow
 import pytest
 import torch
+import torchrl
 
 from lcbench import tracking
 from lcbench.config import Config
@@ -58,15 +61,56 @@ def test_flatten_and_tags():
     cfg = _cfg()
     flat = tracking.flatten(cfg)
     assert flat["agent.lr"] == "0.00025" and flat["env.rules.enabled"] == "False"
-    assert flat["env.traffic_window_m"].startswith("[")
+    window = cfg["env"]["traffic_window_m"]
+    assert isinstance(window, list) and json.loads(flat["env.traffic_window_m"]) == window
     labels = tracking.run_labels(cfg, "udacity")
     tags = tracking.run_tags(cfg, labels, "test", train_run_id="abc")
     for key in ("method", "reward", "rules", "seed", "stage", "env", "experiment", "config_hash"):
         assert f"lcbench.{key}" in tags
     assert tags["lcbench.train_run_id"] == "abc" and tags["lcbench.rules"] == "off"
-    assert tags["lcbench.git_dirty"] in ("true", "false")
-    assert tags["lcbench.version.torchrl"].startswith("0.")
+    assert tags["lcbench.version.torchrl"] == torchrl.__version__
+    assert tags["lcbench.version.torch"] == torch.__version__
+    assert tags["lcbench.version.mlflow"] == mlflow.__version__
     assert tracking.run_name(labels, "train") == "dqn-paper-rules_off-s0-train"
+
+
+def test_provenance_tags_are_the_commit_and_whether_tracked_files_changed(tmp_path, monkeypatch):
+    """Read from git in a checkout of our own: the commit, then dirty only once a tracked file
+    changes (an untracked file does not count); outside any checkout, an unknown commit."""
+    repo = tmp_path / "repo"
+    repo.mkdir()
+
+    def git(*args: str) -> str:
+        ident = ["-c", "user.name=lcbench", "-c", "user.email=lcbench@example.org"]
+        done = subprocess.run(
+            ["git", *ident, *args], cwd=repo, check=True, capture_output=True, text=True
+        )
+        return done.stdout.strip()
+
+    git("init", "-q")
+    (repo / "code.py").write_text("x = 1\n")
+    git("add", "code.py")
+    git("commit", "-q", "-m", "one")
+    monkeypatch.setattr(tracking, "PROJECT_DIR", repo)
+    tags = tracking.provenance_tags()
+    head = git("rev-parse", "HEAD")
+    assert tags["lcbench.git_commit"] == head and tags["mlflow.source.git.commit"] == head
+    assert tags["lcbench.git_dirty"] == "false"
+    (repo / "notes.txt").write_text("untracked")
+    assert tracking.provenance_tags()["lcbench.git_dirty"] == "false"
+    (repo / "code.py").write_text("x = 2\n")
+    assert tracking.provenance_tags()["lcbench.git_dirty"] == "true"
+    git("commit", "-q", "-am", "two")
+    tags = tracking.provenance_tags()
+    assert tags["lcbench.git_commit"] == git("rev-parse", "HEAD") != head
+    assert tags["lcbench.git_dirty"] == "false"
+
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    monkeypatch.setattr(tracking, "PROJECT_DIR", plain)
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path))
+    tags = tracking.provenance_tags()
+    assert tags["lcbench.git_commit"] == "unknown" and tags["lcbench.git_dirty"] == "false"
 
 
 def test_run_logs_batched_episodes_params_and_finds_itself(store):
@@ -119,28 +163,52 @@ def test_missing_q_network_is_a_clear_error(store):
     run.finish()
 
 
-def test_retry_backs_off_while_database_is_locked():
+def test_retry_backs_off_while_database_is_locked(monkeypatch):
+    """Pauses double from 0.1 s up to 5 s (jitter fixed at its middle, x1), the last attempt's
+    error is raised, and any other error is raised at once."""
+    pauses: list[float] = []
+    monkeypatch.setattr(tracking.time, "sleep", pauses.append)
+    monkeypatch.setattr(tracking.random, "random", lambda: 0.5)
     calls = []
 
-    def flaky():
+    def locked_until(n: int):
+        def call():
+            calls.append(1)
+            if len(calls) < n:
+                raise RuntimeError("(sqlite3.OperationalError) database is locked")
+            return "ok"
+
+        return call
+
+    assert tracking.retry(locked_until(4)) == "ok" and len(calls) == 4
+    assert pauses == pytest.approx([0.1, 0.2, 0.4])
+
+    calls.clear()
+    pauses.clear()
+    with pytest.raises(RuntimeError, match="database is locked"):
+        tracking.retry(locked_until(100), attempts=8)
+    assert len(calls) == 8
+    assert pauses == pytest.approx([0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 5.0])
+
+    calls.clear()
+    pauses.clear()
+
+    def other():
         calls.append(1)
-        if len(calls) < 3:
-            raise RuntimeError("(sqlite3.OperationalError) database is locked")
-        return "ok"
+        raise ValueError("other")
 
-    assert tracking.retry(flaky) == "ok" and len(calls) == 3
-    with pytest.raises(ValueError):
-        tracking.retry(lambda: (_ for _ in ()).throw(ValueError("other")))
+    with pytest.raises(ValueError, match="other"):
+        tracking.retry(other)
+    assert len(calls) == 1 and pauses == []
 
 
+@pytest.mark.timeout(60)  # a hang guard; how fast it fails is `make bench` country, not a test's
 def test_unreachable_server_fails_fast():
     with socket.socket() as s:  # a free port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    t0 = time.perf_counter()
-    with pytest.raises(tracking.TrackingError, match="not reachable"):
+    with pytest.raises(tracking.TrackingError, match=f"http://127.0.0.1:{port} is not reachable"):
         tracking.connect(f"http://127.0.0.1:{port}")
-    assert time.perf_counter() - t0 < 10
 
 
 @pytest.mark.parametrize("uri", ["foo://bar", "sqlite:////proc/no/such/dir/mlflow.db"])
