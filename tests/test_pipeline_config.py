@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import socket
 import sqlite3
 import subprocess
@@ -11,8 +12,8 @@ from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
-from hydra.errors import HydraException
-from omegaconf.errors import OmegaConfBaseException
+from hydra.errors import ConfigCompositionException, MissingConfigException
+from omegaconf.errors import ConfigAttributeError, ValidationError
 
 from lcbench.config import ConfigError
 from lcbench.env.config import DEFAULTS
@@ -88,21 +89,39 @@ def test_experiments_compose_with_their_sweeps():
 
 
 @pytest.mark.parametrize(
-    "override,error",
+    "override,error,message,cause,cause_message",
     [
-        ("method=nope", HydraException),
-        ("reward=nope", HydraException),
-        ("agent.lrr=1", HydraException),
-        ("agent.lr=abc", HydraException),
-        ("agent.lr=0", ConfigError),
-        ("train.episodes=0", ConfigError),
-        ("env.reward=nope", ConfigError),
-        ("env.lanes_count=4", ConfigError),
+        ("method=nope", MissingConfigException, "Could not find 'method/nope'", None, None),
+        ("reward=nope", MissingConfigException, "Could not find 'reward/nope'", None, None),
+        (
+            "agent.lrr=1",
+            ConfigCompositionException,
+            "Could not override 'agent.lrr'",
+            ConfigAttributeError,
+            "Key 'lrr' not in 'AgentConfig'",
+        ),
+        (
+            "agent.lr=abc",
+            ConfigCompositionException,
+            "Error merging override agent.lr=abc",
+            ValidationError,
+            "Value 'abc' of type 'str' could not be converted to Float",
+        ),
+        ("agent.lr=0", ConfigError, "agent.lr=0.0: must be positive", None, None),
+        ("train.episodes=0", ConfigError, "train.episodes=0: must be positive", None, None),
+        ("env.reward=nope", ConfigError, "env.reward='nope': unknown reward", None, None),
+        ("env.lanes_count=4", ConfigError, "only 3 lanes are supported", None, None),
     ],
 )
-def test_bad_values_fail_at_composition(override, error):
-    with pytest.raises((error, OmegaConfBaseException)):
+def test_bad_values_fail_at_composition(override, error, message, cause, cause_message):
+    """Each bad value fails with its own exception type and the message naming the key (the
+    schema's, Hydra's or lcbench's own check), not just any config error."""
+    with pytest.raises(error, match=re.escape(message)) as info:
         _compose(override)
+    assert type(info.value) is error, repr(info.value)  # not a subclass standing in for it
+    if cause is not None:
+        assert type(info.value.__cause__) is cause, repr(info.value.__cause__)
+        assert cause_message in str(info.value.__cause__)
 
 
 def _cli(*args: str, env: dict | None = None, timeout: float = 120):
@@ -127,7 +146,7 @@ def _cli(*args: str, env: dict | None = None, timeout: float = 120):
         (["agent.lrr=1"], "Key 'lrr' not in 'AgentConfig'"),
     ],
 )
-def test_cli_bad_input_is_one_line_and_nonzero(args, needle, tmp_path):
+def test_cli_bad_input_is_one_line_and_exit_status_2(args, needle, tmp_path):
     db = tmp_path / "mlflow.db"
     proc = _cli(*args, f"tracking.uri=sqlite:///{db}", f"hydra.run.dir={tmp_path}")
     assert proc.returncode == 2
