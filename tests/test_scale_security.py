@@ -29,10 +29,19 @@ FORBIDDEN_ATTRS = {
 }
 
 
-def _calls(path: Path):
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.Call):
-            yield node
+def _calls(tree: ast.AST):
+    """(enclosing function's qualified name, call) for every call in the module."""
+
+    def walk(node: ast.AST, scope: str):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                yield from walk(child, f"{scope}.{child.name}" if scope else child.name)
+                continue
+            if isinstance(child, ast.Call):
+                yield scope, child
+            yield from walk(child, scope)
+
+    yield from walk(tree, "")
 
 
 def _keyword(call: ast.Call, name: str):
@@ -42,27 +51,80 @@ def _keyword(call: ast.Call, name: str):
     return None
 
 
+def _scan(source: str, name: str) -> tuple[list[str], list[str]]:
+    """The offences in one module's source, and where it calls torch.load (function names)."""
+    offences, torch_loads = [], []
+    for scope, call in _calls(ast.parse(source, name)):
+        where = f"{name}:{call.lineno}"
+        fn = call.func
+        if isinstance(fn, ast.Name) and fn.id in FORBIDDEN_NAMES:
+            offences.append(f"{where} {fn.id}()")
+        elif isinstance(fn, ast.Attribute):
+            owner = fn.value.id if isinstance(fn.value, ast.Name) else None
+            if (owner, fn.attr) in FORBIDDEN_ATTRS:
+                offences.append(f"{where} {owner}.{fn.attr}()")
+            if (owner, fn.attr) == ("torch", "load"):
+                torch_loads.append(f"{name}:{scope}")
+                if _keyword(call, "weights_only") is not True:
+                    offences.append(f"{where} torch.load without weights_only=True")
+            if fn.attr == "load" and _keyword(call, "allow_pickle") is True:
+                offences.append(f"{where} load(allow_pickle=True)")
+    return offences, torch_loads
+
+
+def test_the_scan_finds_each_kind_of_offence():
+    """The scanner itself, on a module that does every forbidden thing once."""
+    bad = """
+import pickle, yaml, marshal, importlib, torch, numpy as np
+from hydra.utils import instantiate
+eval("1"); exec("x = 1"); compile("1", "f", "eval"); __import__("os")
+pickle.load(f); pickle.loads(b); pickle.Unpickler(f); marshal.loads(b)
+yaml.load(s); yaml.unsafe_load(s); yaml.full_load(s); importlib.import_module("os")
+instantiate(cfg)
+def restore(path):
+    torch.load(path)
+    torch.load(path, weights_only=False)
+    torch.load(path, weights_only=True)
+    np.load(path, allow_pickle=True)
+yaml.safe_load(s); np.load(path)
+"""
+    offences, torch_loads = _scan(bad, "bad.py")
+    found = [o.split(" ", 1)[1] for o in offences]
+    assert found == [
+        "eval()",
+        "exec()",
+        "compile()",
+        "__import__()",
+        "pickle.load()",
+        "pickle.loads()",
+        "pickle.Unpickler()",
+        "marshal.loads()",
+        "yaml.load()",
+        "yaml.unsafe_load()",
+        "yaml.full_load()",
+        "importlib.import_module()",
+        "instantiate()",
+        "torch.load without weights_only=True",
+        "torch.load without weights_only=True",
+        "load(allow_pickle=True)",
+    ]
+    assert torch_loads == ["bad.py:restore"] * 3
+
+
 def test_no_code_from_data_and_every_torch_load_is_weights_only():
-    assert len(SOURCES) > 20
-    offences, torch_loads = [], 0
+    assert REPO / "lcbench" / "tracking" / "__init__.py" in SOURCES
+    assert REPO / "pipelines" / "train.py" in SOURCES
+    offences, torch_loads = [], []
     for path in SOURCES:
-        for call in _calls(path):
-            where = f"{path.relative_to(REPO)}:{call.lineno}"
-            fn = call.func
-            if isinstance(fn, ast.Name) and fn.id in FORBIDDEN_NAMES:
-                offences.append(f"{where} {fn.id}()")
-            elif isinstance(fn, ast.Attribute):
-                owner = fn.value.id if isinstance(fn.value, ast.Name) else None
-                if (owner, fn.attr) in FORBIDDEN_ATTRS:
-                    offences.append(f"{where} {owner}.{fn.attr}()")
-                if (owner, fn.attr) == ("torch", "load"):
-                    torch_loads += 1
-                    if _keyword(call, "weights_only") is not True:
-                        offences.append(f"{where} torch.load without weights_only=True")
-                if fn.attr == "load" and _keyword(call, "allow_pickle") is True:
-                    offences.append(f"{where} load(allow_pickle=True)")
+        found, loads = _scan(path.read_text(), str(path.relative_to(REPO)))
+        offences += found
+        torch_loads += loads
     assert not offences, offences
-    assert torch_loads >= 2  # the checkpoint and the Q-network loaders
+    # torch.load is called exactly where checkpoints and the Q-network are read back
+    assert sorted(torch_loads) == [
+        "lcbench/tracking/__init__.py:Run.load_checkpoint",
+        "lcbench/tracking/__init__.py:load_q_network",
+    ]
 
 
 class _Payload:
