@@ -8,6 +8,7 @@ import json
 import os
 import stat
 
+import joblib
 import pytest
 import submitit
 from hydra import compose, initialize_config_dir
@@ -27,7 +28,8 @@ def _hydra_cfg(*overrides: str):
 def test_multirun_launches_with_joblib_one_job_per_core_by_default():
     launcher = _hydra_cfg().hydra.launcher
     assert launcher._target_.endswith("JoblibLauncher")
-    assert launcher.n_jobs in (-1, os.cpu_count())  # joblib's -1 is one job per core
+    assert launcher.n_jobs == -1
+    assert joblib.effective_n_jobs(launcher.n_jobs) == joblib.cpu_count()  # -1: one per core
     assert launcher.prefer == "processes"
 
 
@@ -42,29 +44,52 @@ def test_submitit_slurm_takes_partition_time_and_cpus_into_the_sbatch_script(tmp
         "hydra.job.name=train",
     )
     assert cfg.hydra.launcher._target_.endswith("SlurmLauncher")
-    # No SLURM here: an `srun` on PATH satisfies submitit's check, and the submission is
-    # captured where the plugin would call sbatch, so the script is the plugin's own.
+    # No SLURM here: an `srun` on PATH satisfies submitit's check, and an `sbatch` on PATH
+    # keeps the script it is handed and answers as SLURM does. Everything up to that call is the
+    # plugin's and submitit's own; only waiting for the jobs' results is cut short.
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
+    submitted = tmp_path / "submitted.sh"
     (bin_dir / "srun").write_text("#!/bin/sh\nexit 1\n")
-    (bin_dir / "srun").chmod(stat.S_IRWXU)
-    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
-    captured = []
-    monkeypatch.setattr(
-        submitit.AutoExecutor, "map_array", lambda self, *a: captured.append(self) or []
+    (bin_dir / "sbatch").write_text(
+        f'#!/bin/sh\ncp "$1" "{submitted}"\necho "Submitted batch job 4242"\n'
     )
+    for tool in ("srun", "sbatch"):
+        (bin_dir / tool).chmod(stat.S_IRWXU)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+
+    class NoSlurmHere(Exception):
+        pass
+
+    def results(job):
+        raise NoSlurmHere(job.job_id)
+
+    monkeypatch.setattr(submitit.SlurmJob, "results", results)
     launcher = instantiate(cfg.hydra.launcher)
     launcher.setup(hydra_context=None, task_function=None, config=cfg)
-    assert launcher.launch([["method=dqn", "seed=0"], ["method=dqn", "seed=1"]], 0) == []
-    script = captured[0]._executor._make_submission_file_text("python -m pipelines.train", "0")
+    with pytest.raises(NoSlurmHere, match="^4242_0$"):  # the first array task's id, from sbatch
+        launcher.launch([["method=dqn", "seed=0"], ["method=dqn", "seed=1"]], 0)
+
+    script = submitted.read_text().splitlines()
+    folder = tmp_path / "sweep" / ".submitit" / "%j"  # conf: ${hydra.sweep.dir}/.submitit/%j
     for line in (
         "#SBATCH --partition=cpu",
         "#SBATCH --time=45",
         "#SBATCH --cpus-per-task=4",
         "#SBATCH --mem=8GB",
         "#SBATCH --job-name=train",
+        "#SBATCH --array=0-1%2",  # both points in one array job
     ):
-        assert line in script.splitlines(), line
+        assert line in script, line
+    assert any(line.endswith("-m submitit.core._submit " + str(folder)) for line in script)
+    # each array task runs the launcher on its own point of the sweep
+    points = {}
+    for task in (0, 1):
+        pickled = folder.parent / f"4242_{task}" / f"4242_{task}_submitted.pkl"
+        delayed = submitit.helpers.DelayedSubmission.load(pickled)
+        overrides, _, num, _ = delayed.args[:4]
+        points[num] = overrides
+    assert points == {0: ["method=dqn", "seed=0"], 1: ["method=dqn", "seed=1"]}
 
 
 @pytest.mark.slow
@@ -85,7 +110,7 @@ def test_submitit_local_sweep_with_one_invalid_point(run_pipeline, tmp_path):
         f"tracking.uri={uri}",
         f"hydra.sweep.dir={sweep}",
     )
-    assert proc.returncode != 0
+    assert proc.returncode == 1, proc.stderr[-3000:]  # a sweep with a failed point exits 1
     assert list((sweep / ".submitit").iterdir())  # the jobs went through submitit
     summary = proc.stderr[proc.stderr.index("lcbench-train: sweep") :].splitlines()
     assert summary[0].endswith(": 1 of 2 points failed"), summary
@@ -124,7 +149,7 @@ def test_evaluate_sweep_summarizes_its_points_too(run_pipeline, tmp_path):
         f"tracking.uri={uri}",
         f"hydra.sweep.dir={tmp_path / 'sweep'}",
     )
-    assert proc.returncode != 0
+    assert proc.returncode == 1, proc.stderr[-3000:]
     summary = proc.stderr[proc.stderr.index("lcbench-evaluate: sweep") :].splitlines()
     assert summary[0].endswith(": 1 of 2 points failed"), summary
     assert summary[1].startswith("  failed #0 agent.lr=0,")
