@@ -128,6 +128,28 @@ def mlflow_server(tmp_path_factory):
 
 
 @pytest.fixture
+def spawn():
+    """`spawn(cmd, **popen_kwargs)`: a subprocess.Popen in its own process group, killed with
+    its children at teardown if it still runs, so a test stopped by its timeout (or a failed
+    assertion) leaves no sweep or training run behind."""
+    procs: list[subprocess.Popen] = []
+
+    def start(cmd: list[str], **kwargs) -> subprocess.Popen:
+        proc = subprocess.Popen(cmd, start_new_session=True, **kwargs)
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(timeout=30)
+
+
+@pytest.fixture
 def run_pipeline():
     """`run_pipeline("pipelines.train", *args, env={...})`: the CompletedProcess of a
     pipeline run from the repository root, with text output."""

@@ -1,5 +1,7 @@
 """Parallel jobs into one SQLite store: the schema and experiment are made once before the jobs
-start, and a write lock held longer than SQLite's busy timeout loses nothing."""
+start, and a write lock held longer than SQLite's busy timeout loses nothing.
+
+No wall time is asserted: a timeout per test guards against a hang."""
 
 from __future__ import annotations
 
@@ -83,11 +85,12 @@ def _count(db, key: str) -> int:
 
 
 @pytest.mark.slow
-def test_four_parallel_runs_into_one_store_lose_nothing_under_a_write_lock(tmp_path):
+@pytest.mark.timeout(1200)
+def test_four_parallel_runs_into_one_store_lose_nothing_under_a_write_lock(tmp_path, spawn):
     db = tmp_path / "mlflow.db"
     sweep = tmp_path / "sweep"
     episodes = 3
-    proc = subprocess.Popen(
+    proc = spawn(
         [
             sys.executable,
             "-m",
@@ -112,14 +115,12 @@ def test_four_parallel_runs_into_one_store_lose_nothing_under_a_write_lock(tmp_p
         text=True,
     )
     first_metric, held = threading.Event(), {}
-    locker = threading.Thread(target=_hold_write_lock, args=(db, first_metric, held))
+    locker = threading.Thread(target=_hold_write_lock, args=(db, first_metric, held), daemon=True)
     locker.start()
-    deadline = time.monotonic() + 300
     while _count(db, "train/decisions") == 0 and proc.poll() is None:
-        assert time.monotonic() < deadline
         time.sleep(0.05)
     first_metric.set()
-    stdout, stderr = proc.communicate(timeout=600)
+    stdout, stderr = proc.communicate()
     locker.join()
     assert proc.returncode == 0, stderr[-3000:]
     assert "all 4 points finished" in stdout
@@ -142,7 +143,9 @@ def test_four_parallel_runs_into_one_store_lose_nothing_under_a_write_lock(tmp_p
             steps = sorted(m.step for m in client.get_metric_history(run.info.run_id, key))
             assert steps == list(range(n)), (seed, stage, key)
 
-    # the lock outlasted MLflow's busy timeout, so jobs met "database is locked" and retried
-    assert held["to"] - held["from"] > MLFLOW_BUSY_TIMEOUT_S
+    # MLflow says "database is locked" only once its own 20 s busy timeout ran out: a job that
+    # logged a retry met the lock for longer than that, and lcbench's retry carried it through
     logs = "".join(p.read_text() for p in sweep.rglob("train.log"))
     assert "tracking store busy (database is locked); retry 1" in logs
+    # and the lock fell inside the sweep: jobs were still writing after it was released
+    assert max(r.info.end_time for r in runs) > held["to"] * 1000

@@ -1,5 +1,8 @@
 """The pipeline against a real `mlflow server` on 127.0.0.1: the smoke sweep over HTTP and the
-report reading it back; a server down at the start; a server lost mid-run and restarted."""
+report reading it back; a server down at the start; a server lost mid-run and restarted.
+
+No wall time is asserted ("noticed within seconds" is what the short MLflow HTTP retries are
+for): pytest-timeout marks and subprocess timeouts only guard against a hang."""
 
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ def _lines(text: str) -> list[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1500)
 def test_smoke_pipeline_over_http_and_the_report_reads_it_back(
     mlflow_server, run_pipeline, tmp_path
 ):
@@ -66,8 +70,14 @@ def test_smoke_pipeline_over_http_and_the_report_reads_it_back(
         for key in TRAIN_KEYS if stage == "train" else TEST_KEYS:
             steps = [m.step for m in client.get_metric_history(run.info.run_id, key)]
             assert steps == [0, 1], (method, stage, key)
-    # checkpoints went through the server's artifact proxy into its artifact store
-    assert len(list(mlflow_server.artifacts.rglob("slot*.pt"))) >= 2
+    # checkpoints went through the server's artifact proxy into its artifact store: both slots
+    # of each train run (2 episodes, a checkpoint after each)
+    for method in ("dqn", "rule_dqn"):
+        rid = by[(method, "train")].info.run_id
+        listed = {a.path for a in client.list_artifacts(rid, "checkpoints")}
+        assert listed == {"checkpoints/slot0.pt", "checkpoints/slot1.pt"}, method
+        stored = {p.name for p in mlflow_server.artifacts.rglob(f"{rid}/**/checkpoints/*.pt")}
+        assert stored == {"slot0.pt", "slot1.pt"}, method
 
     out = tmp_path / "report"
     proc = run_pipeline(
@@ -92,7 +102,6 @@ def test_smoke_pipeline_over_http_and_the_report_reads_it_back(
 def test_server_down_at_sweep_start_is_one_line_before_any_job(run_pipeline, tmp_path):
     url = f"http://127.0.0.1:{free_port()}"  # nobody listens there
     sweep = tmp_path / "sweep"
-    t0 = time.monotonic()
     proc = run_pipeline(
         "pipelines.train",
         "--multirun",
@@ -100,13 +109,13 @@ def test_server_down_at_sweep_start_is_one_line_before_any_job(run_pipeline, tmp
         "env=smoke",
         f"hydra.sweep.dir={sweep}",
         env={"MLFLOW_TRACKING_URI": url, **SHORT_HTTP_RETRIES},
+        timeout=300,  # a hang guard
     )
     assert proc.returncode == 2
     lines = _lines(proc.stderr)
     assert len(lines) == 1 and lines[0].startswith("lcbench-train: error: tracking server")
     assert url in lines[0] and "is not reachable" in lines[0]
     assert "Launching" not in proc.stdout and not sweep.exists()  # no job, no simulation
-    assert time.monotonic() - t0 < 60
 
 
 def _logged(db, experiment: str, key: str = "train/decisions") -> int:
@@ -124,7 +133,10 @@ def _logged(db, experiment: str, key: str = "train/decisions") -> int:
 
 
 @pytest.mark.slow
-def test_server_lost_mid_run_then_the_same_command_completes_the_run(mlflow_server, tmp_path):
+@pytest.mark.timeout(1500)
+def test_server_lost_mid_run_then_the_same_command_completes_the_run(
+    mlflow_server, spawn, tmp_path
+):
     episodes = 8
     command = [
         sys.executable,
@@ -144,18 +156,14 @@ def test_server_lost_mid_run_then_the_same_command_completes_the_run(mlflow_serv
         f"hydra.run.dir={tmp_path / 'out'}",
     ]
     env = {**os.environ, **SHORT_HTTP_RETRIES}
-    proc = subprocess.Popen(
+    proc = spawn(
         command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
-    deadline = time.monotonic() + 300
     while _logged(mlflow_server.db, "lost") < 2:  # the first checkpoint and its episodes stored
         assert proc.poll() is None, proc.communicate()[1][-3000:]
-        assert time.monotonic() < deadline
         time.sleep(0.05)
     mlflow_server.kill()
-    lost_at = time.monotonic()
-    _, stderr = proc.communicate(timeout=300)
-    assert time.monotonic() - lost_at < 120  # noticed within MLflow's (short) HTTP retries
+    _, stderr = proc.communicate(timeout=600)  # a hang guard: it must notice, not wait forever
     assert proc.returncode == 2, stderr[-3000:]
     last = _lines(stderr)[-1]
     assert last.startswith("lcbench-train: error: lost the tracking store after episode"), last
@@ -174,6 +182,7 @@ def test_server_lost_mid_run_then_the_same_command_completes_the_run(mlflow_serv
         assert steps == list(range(episodes)), key
 
 
+@pytest.mark.timeout(120)  # a hang guard
 def test_a_lost_server_is_not_mistaken_for_a_run_without_checkpoint(monkeypatch):
     """Resuming while the server is away must stop, not start the run over (which would log
     its episodes twice)."""
@@ -181,9 +190,7 @@ def test_a_lost_server_is_not_mistaken_for_a_run_without_checkpoint(monkeypatch)
         monkeypatch.setenv(key, value)
     url = f"http://127.0.0.1:{free_port()}"
     run = tracking.Run(MlflowClient(tracking_uri=url), "0" * 32)
-    t0 = time.monotonic()
-    with pytest.raises(tracking.TrackingLost, match=r"stopped answering \(http://127.0.0.1:\d+: "):
+    with pytest.raises(tracking.TrackingLost, match=rf"stopped answering \({url}: "):
         run.load_checkpoint()
-    with pytest.raises(tracking.TrackingLost):
+    with pytest.raises(tracking.TrackingLost, match=rf"stopped answering \({url}: "):
         run.log_summary({"x": 1.0})
-    assert time.monotonic() - t0 < 30

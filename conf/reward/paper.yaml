@@ -1,4 +1,0 @@
-# @package env
-# Reward variant paper (coefficients in lcbench/env/reward.py); reward_overrides: any coefficient.
-reward: paper
-reward_overrides: {}
