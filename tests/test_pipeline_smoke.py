@@ -13,9 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+import torch.nn.functional as F
 from mlflow.tracking import MlflowClient
 
+from lcbench import tracking
 from lcbench.agents import load_greedy_policy
+from lcbench.env import LaneChangeEnv
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -43,6 +47,37 @@ TEST_METRICS = [
 ]
 SUMMARIES = ["test/safety_rate", "test/mean_avg_speed_mph", "test/mean_lane_changes"]
 METHODS = ["dqn", "rule_dqn", "rules_only", "keep_lane", "mobil"]
+
+
+def _q_values(state: dict, obs: dict) -> torch.Tensor:
+    """PAPER.md's network written out with plain convolutions on the checkpoint's weights: not
+    the network class's own forward (unfolded windows) and not TorchRL's actor."""
+
+    def w(name: str) -> torch.Tensor:
+        return state[f"module.0.module.{name}"]
+
+    x = torch.as_tensor(obs["grid"], dtype=torch.float32)[None, None]  # 1 x 1 x 45 x 3
+    for conv in ("conv.0", "conv.2", "conv.4"):
+        x = F.relu(F.conv2d(x, w(f"{conv}.weight"), w(f"{conv}.bias")))
+    x = torch.cat([x.flatten(1), torch.as_tensor(obs["ego"], dtype=torch.float32)[None]], dim=1)
+    for dense in ("head.0", "head.2"):
+        x = F.relu(F.linear(x, w(f"{dense}.weight"), w(f"{dense}.bias")))
+    return F.linear(x, w("head.4.weight"), w("head.4.bias"))[0]
+
+
+def _observations(n: int = 25) -> list[dict]:
+    """Real observations of a short lap, under random actions."""
+    env = LaneChangeEnv(config={"lap_length_m": 300.0})
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    out = [obs]
+    while len(out) < n:
+        obs, _, terminated, truncated, _ = env.step(int(rng.integers(3)))
+        out.append(obs)
+        if terminated or truncated:
+            obs, _ = env.reset(seed=len(out))
+    env.close()
+    return out
 
 
 def _run(module: str, *args: str, uri: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -73,6 +108,7 @@ def test_smoke_sweep_logs_every_contract_metric(tmp_path):
     exp = client.get_experiment_by_name("lcbench")
     runs = client.search_runs([exp.experiment_id], max_results=100)
     assert all(r.info.status == "FINISHED" for r in runs)
+    observations = _observations()
     by = {(r.data.tags["lcbench.method"], r.data.tags["lcbench.stage"]): r for r in runs}
     assert sorted(by) == sorted(
         [(m, "test") for m in METHODS] + [("dqn", "train"), ("rule_dqn", "train")]
@@ -87,15 +123,30 @@ def test_smoke_sweep_logs_every_contract_metric(tmp_path):
         assert {"config.yaml", "checkpoints", "model"} <= artifacts
         assert by[(method, "test")].data.tags["lcbench.train_run_id"] == train.info.run_id
         policy = load_greedy_policy(train.info.run_id, uri)  # what other stages use
-        obs = {"grid": np.ones((45, 3), np.float32), "ego": np.array([0.5, 1, 1], np.float32)}
-        assert policy(obs) in (0, 1, 2)
+        state = tracking.load_q_network(client, train.info.run_id)
+        for obs in observations:
+            q = _q_values(state, obs)
+            assert policy(obs) == int(torch.argmax(q)), (method, q)
     for method in METHODS:
         test = by[(method, "test")]
+        episodes = {}
         for key in TEST_METRICS:
-            assert [m.step for m in client.get_metric_history(test.info.run_id, key)] == [0, 1]
-        for key in SUMMARIES:
-            assert key in test.data.metrics
-        assert 0.0 <= test.data.metrics["test/safety_rate"] <= 1.0
+            history = sorted(client.get_metric_history(test.info.run_id, key), key=lambda m: m.step)
+            assert [m.step for m in history] == [0, 1]
+            episodes[key] = [m.value for m in history]
+        # the summaries are the run's own episodes reduced: the share of test episodes without a
+        # collision, and the means over them
+        collisions = episodes["test/collisions"]
+        summaries = test.data.metrics
+        assert set(SUMMARIES) <= set(summaries)
+        assert summaries["test/safety_rate"] == pytest.approx(
+            sum(1 for c in collisions if c == 0) / len(collisions)
+        ), method
+        for summary, key in (
+            ("test/mean_avg_speed_mph", "test/avg_speed_mph"),
+            ("test/mean_lane_changes", "test/lane_changes"),
+        ):
+            assert summaries[summary] == pytest.approx(np.mean(episodes[key])), (method, summary)
     assert by[("keep_lane", "test")].data.metrics["test/mean_lane_changes"] == 0
 
     # the test stage alone, on the finished train run, with more test episodes

@@ -13,15 +13,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from mlflow.tracking import MlflowClient
 
 REPO = Path(__file__).resolve().parents[1]
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(
-        not (REPO / "pipelines" / "train.py").exists(), reason="pipelines.train not present"
-    ),
-]
+pytestmark = pytest.mark.slow
 
 
 def _run(args, uri, timeout=900):
@@ -66,10 +62,29 @@ def test_report_from_smoke_pipeline(tmp_path):
     assert "Does rule-based DQN beat DQN?" in proc.stdout
     with open(out / "paper_table.csv", newline="") as f:
         rows = {r["method"]: r for r in csv.DictReader(f)}
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("lcbench")
     for method in ("dqn", "rule_dqn", "keep_lane"):
         assert int(rows[method]["n_seeds"]) == 1
-        assert 0.0 < float(rows[method]["avg_speed_mph"]) <= 50.0
-        assert 0.0 <= float(rows[method]["safety_rate"]) <= 1.0
+        # one seed: the table's numbers are that test run's episodes, reduced
+        (test,) = client.search_runs(
+            [exp.experiment_id],
+            f"tags.`lcbench.method` = '{method}' and tags.`lcbench.stage` = 'test'",
+        )
+
+        def episodes(key, run_id=test.info.run_id):
+            history = client.get_metric_history(run_id, key)
+            return [m.value for m in sorted(history, key=lambda m: m.step)]
+
+        speed, collisions = episodes("test/avg_speed_mph"), episodes("test/collisions")
+        assert len(speed) == len(collisions) == 2  # the smoke experiment's test episodes
+        safe = sum(1 for c in collisions if c == 0) / len(collisions)
+        assert float(rows[method]["avg_speed_mph"]) == pytest.approx(sum(speed) / len(speed))
+        assert float(rows[method]["safety_rate"]) == pytest.approx(safe), method
+        km = sum(episodes("test/distance_m")) / 1000.0
+        assert float(rows[method]["collisions_per_100km"]) == pytest.approx(
+            sum(collisions) / km * 100.0
+        ), method
     assert int(rows["mobil"]["n_seeds"]) == 0
     with open(out / "ablation_table.csv", newline="") as f:
         ablation = list(csv.DictReader(f))
