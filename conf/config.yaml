@@ -1,6 +1,9 @@
-# lcbench: one run = env x reward x rules x agent x method x seed. See DESIGN.md.
+# lcbench: one run = env x reward x rules x agent x method x seed (docs/contracts.md).
+# Every key and its default is in lcbench/config.py (the schema `lcbench_schema`); this file and
+# the group options only say what differs from there. Reward options come from the reward
+# variants themselves (pipelines/schema.py).
 defaults:
-  - lcbench_schema          # structured config (pipelines/schema.py): typos fail early
+  - lcbench_schema
   - env: udacity
   - reward: paper
   - rules: "off"
@@ -9,26 +12,6 @@ defaults:
   - _self_
   - experiment: null        # experiment=paper_table|reward_ablation|smoke (sweeps, --multirun)
   - override hydra/launcher: joblib
-
-seed: 0
-threads: 1                  # torch threads per run; a sweep runs one job per core
-progress: true
-experiment_name: adhoc
-
-train:
-  episodes: 100
-  checkpoint_every: 5       # episodes; metrics are logged once their checkpoint is stored
-  test_after: true          # the train pipeline runs the test stage right after training
-
-test:
-  episodes: 10
-  video: false
-  train_run_id: null
-
-tracking:
-  uri: null                 # null: $MLFLOW_TRACKING_URI, else sqlite:///<project>/mlflow.db
-  experiment: lcbench
-  skip_finished: true       # a finished run with the same config hash is not run again
 
 hydra:
   job:

@@ -82,7 +82,7 @@ def lap_throughput(
     decisions = steps = 0
     wall = cpu = 0.0
     truncated = False
-    dt = 1.0 / env.config["simulation_frequency"]
+    dt = 1.0 / env.params.simulation_frequency
     while not truncated and (max_decisions is None or decisions < max_decisions):
         action = policy(observation)
         start, start_cpu = time.perf_counter(), time.process_time()
@@ -101,7 +101,7 @@ def lap_throughput(
         cpu_s=cpu,
         distance_m=float(info["distance_m"]),
         full_lap=bool(truncated),
-        observe_s_per_decision=_observe_cost(env._observe),
+        observe_s_per_decision=_observe_cost(env.observation_type.observe),
     )
     result.notes.append(f"{env.traffic.params.vehicles_count} traffic vehicles")
     env.close()
@@ -268,7 +268,7 @@ class TrainingThroughput:
 
 
 def forward_flop(batch: int) -> float:
-    """Multiply-adds x 2 of one forward pass of PAPER.md's network (valid convolutions)."""
+    """Multiply-adds x 2 of one forward pass of docs/paper.md's network (valid convolutions)."""
     from lcbench.agents.network import GRID_SHAPE, N_ACTIONS
 
     rows, cols = GRID_SHAPE
@@ -307,18 +307,18 @@ def training_throughput(
     import tempfile
 
     import torch
-    from omegaconf import OmegaConf
 
     from lcbench import tracking
-    from lcbench.agents.stages import train_stage
     from lcbench.config import Config, validate
+    from lcbench.env import EnvConfig
+    from lcbench.stages import train_stage
 
-    cfg = OmegaConf.to_container(OmegaConf.structured(Config))
-    cfg["env"].update(env or {})
-    cfg["env"]["lap_length_m"] = max(50.0, decisions / episodes * METRES_PER_DECISION)
-    cfg["train"].update(episodes=episodes, checkpoint_every=1, test_after=False)
-    cfg.update(seed=seed, threads=threads, progress=False)
-    cfg["tracking"]["experiment"] = "bench"
+    cfg = Config()
+    cfg.env = EnvConfig.from_dict({**cfg.env.as_dict(), **(env or {})})
+    cfg.env.lap_length_m = max(50.0, decisions / episodes * METRES_PER_DECISION)
+    cfg.train.episodes, cfg.train.checkpoint_every, cfg.train.test_after = episodes, 1, False
+    cfg.seed, cfg.threads, cfg.progress = seed, threads, False
+    cfg.tracking.experiment = "bench"
     validate(cfg)
     previous_threads = torch.get_num_threads()
     with tempfile.TemporaryDirectory(dir=store_dir) as tmp:
@@ -355,8 +355,8 @@ def training_throughput(
         update_cpu_ms=t["update_cpu_ms"],
         rest_cpu_s_per_decision=(t["cpu_seconds"] - update_cpu_s) / t["decisions"],
         parts=parts,
-        forward_flop=forward_flop(cfg["agent"]["batch_size"]),
-        batch_size=cfg["agent"]["batch_size"],
+        forward_flop=forward_flop(cfg.agent.batch_size),
+        batch_size=cfg.agent.batch_size,
         gemm_gflops=gflops,
         store_setup_s=store_s,
     )

@@ -1,118 +1,78 @@
-"""Typed configuration of a run: plain dataclasses, no Hydra.
+"""Typed configuration of a run: plain dataclasses, no Hydra; each default written once here.
 
-The pipelines register these as Hydra structured configs, so a typo or a value of the wrong type
-fails at composition; `validate` adds the checks a type cannot express (positive counts, known
-names) so that every bad input is reported in one line before any simulation starts.
+The pipelines register `Config` as Hydra's structured config (so a typo or a value of the wrong
+type fails at composition) and hand the library `OmegaConf.to_object(cfg)`, a `Config`.
+`validate` is the one check of the values: every number finite and within the bounds its field
+declares (`lcbench.checks`), names that become paths safe, and the few rules that tie two keys
+together. Each refusal is a one-line `ConfigError` naming the dotted key.
 """
 
 from __future__ import annotations
 
-import copy
+import re
 from dataclasses import dataclass, field
-from typing import Any
 
-from lcbench.env.config import DEFAULTS as ENV_DEFAULTS
-from lcbench.env.config import merged
-from lcbench.env.config import validate as validate_env
-from lcbench.env.reward import REWARD_VARIANTS
+from lcbench.checks import check_fields, choice, fail, number
+from lcbench.env.config import EnvConfig, check_env_config
+from lcbench.errors import ConfigError
+from lcbench.names import METHODS
 
-METHODS = ("dqn", "rule_dqn", "rules_only", "keep_lane", "mobil")
-LEARNING_METHODS = ("dqn", "rule_dqn")
-REWARDS = tuple(REWARD_VARIANTS)
 EPSILON_SCHEDULES = ("report", "staged")
-
-
-class ConfigError(ValueError):
-    """A bad configuration value; its message is one line naming the key."""
-
-
-def _env_default(key: str):
-    """The environment's own default, so this schema and lcbench.env never disagree."""
-    return field(default_factory=lambda: copy.deepcopy(ENV_DEFAULTS[key]))
-
-
-@dataclass
-class RulesConfig:
-    enabled: bool = ENV_DEFAULTS["rules"]["enabled"]
-    horizon_steps: int = ENV_DEFAULTS["rules"]["horizon_steps"]
-    step_s: float = ENV_DEFAULTS["rules"]["step_s"]
-    threshold_m: float = ENV_DEFAULTS["rules"]["threshold_m"]
-
-
-@dataclass
-class EnvConfig:
-    """The environment's config keys, named exactly as in docs/contracts.md."""
-
-    lanes_count: int = _env_default("lanes_count")
-    lane_width: float = _env_default("lane_width")
-    lap_length_m: float = _env_default("lap_length_m")
-    simulation_frequency: int = _env_default("simulation_frequency")
-    decision_min_interval_s: float = _env_default("decision_min_interval_s")
-    settle_offset_m: float = _env_default("settle_offset_m")
-    max_decision_period_s: float = _env_default("max_decision_period_s")
-    traffic_density: float = _env_default("traffic_density")
-    traffic_window_m: list[float] = _env_default("traffic_window_m")
-    traffic_speed_range: list[float] = _env_default("traffic_speed_range")
-    traffic_core: str = _env_default("traffic_core")
-    ego_initial_speed: float = _env_default("ego_initial_speed")
-    ego_target_speed_mph: float = _env_default("ego_target_speed_mph")
-    speed_limit_mph: float = _env_default("speed_limit_mph")
-    ego_acceleration: float = _env_default("ego_acceleration")
-    ego_follow_distance_m: float = _env_default("ego_follow_distance_m")
-    reward: str = _env_default("reward")
-    reward_overrides: dict[str, Any] = _env_default("reward_overrides")  # numbers and flags
-    rules: RulesConfig = field(default_factory=RulesConfig)
-    collision_terminates: bool = _env_default("collision_terminates")
-    chain_window_s: float = _env_default("chain_window_s")
-    chain_zone_m: list[float] = _env_default("chain_zone_m")
+MAX_SEED = 2**32 - 1
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
+"""Experiment names become MLflow experiments and artifact folders: no separators, no '..'."""
 
 
 @dataclass
 class EpsilonConfig:
     """`report`: start x decay**updates, floored; `staged`: the code's floors by episode."""
 
-    schedule: str = "report"
-    start: float = 1.0
-    decay: float = 0.99985
-    floor: float = 0.03
+    schedule: str = choice("report", EPSILON_SCHEDULES)
+    start: float = number(1.0, 0.0, 1.0)
+    decay: float = number(0.99985, 0.0, 1.0, open_low=True, doc="per update")
+    floor: float = number(0.03, 0.0, 1.0)
     staged_floors: list[list[float]] = field(default_factory=lambda: [[40.0, 0.3], [70.0, 0.1]])
 
 
 @dataclass
 class AgentConfig:
-    lr: float = 0.00025
-    gamma: float = 0.9
-    batch_size: int = 16
+    """The paper's DQN table (docs/paper.md)."""
+
+    lr: float = number(0.00025, 0.0, 1.0, open_low=True, doc="Adam's learning rate")
+    gamma: float = number(0.9, 0.0, 0.9999, doc="discount")
+    batch_size: int = number(16, 1, 4096, doc="8 lane-change + 8 keep-lane transitions")
     two_memories: bool = True
-    memory_size: int = 20000
-    target_update_every: int = 10
+    memory_size: int = number(20_000, 1, 10_000_000, doc="transitions per memory")
+    target_update_every: int = number(10, 1, 1_000_000, doc="updates between target copies")
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
 
 
 @dataclass
 class MethodConfig:
-    name: str = "dqn"
+    name: str = choice("dqn", METHODS)
 
 
 @dataclass
 class TrainConfig:
-    episodes: int = 100
-    checkpoint_every: int = 5
-    test_after: bool = True
+    episodes: int = number(100, 1, 100_000)
+    checkpoint_every: int = number(5, 1, 100_000, doc="episodes; metrics logged with them")
+    test_after: bool = True  # the train pipeline runs the test stage right after training
 
 
 @dataclass
 class TestConfig:
-    episodes: int = 10
-    video: bool = False
+    episodes: int = number(10, 1, 10_000)
+    video: bool = False  # log a GIF of the first test lap as an artifact of the test run
+    video_seconds: float = number(30.0, 0.0, 3600.0, open_low=True, doc="simulated seconds")
+    video_fps: int = number(15, 1, 60, doc="frames per simulated second")
     train_run_id: str | None = None  # evaluate this train run instead of the one found by hash
 
 
 @dataclass
 class TrackingConfig:
-    uri: str | None = None
+    uri: str | None = None  # None: $MLFLOW_TRACKING_URI, else sqlite:///<project>/mlflow.db
     experiment: str = "lcbench"
-    skip_finished: bool = True
+    skip_finished: bool = True  # a finished run with the same config hash is not run again
 
 
 @dataclass
@@ -123,58 +83,44 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     test: TestConfig = field(default_factory=TestConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    seed: int = 0
-    threads: int = 1
+    seed: int = number(0, 0, MAX_SEED)
+    threads: int = number(1, 1, 256, doc="torch threads of one run")
     progress: bool = True
     experiment_name: str = "adhoc"
 
 
-def env_kwargs(env: dict[str, Any]) -> dict[str, Any]:
-    """The dict handed to `gym.make(..., config=...)` (a copy, safe to mutate)."""
-    return copy.deepcopy(dict(env))
+def check_name(key: str, value: str) -> None:
+    if not isinstance(value, str) or not NAME_PATTERN.match(value) or ".." in value:
+        fail(key, value, "expected a name of letters, digits, '_', '-', '.' (at most 100)")
 
 
-def validate(cfg: dict[str, Any]) -> None:
-    """Raise ConfigError (one line) for values a type annotation cannot rule out."""
-
-    def need(ok: bool, key: str, why: str) -> None:
-        if not ok:
-            raise ConfigError(f"{key}={_get(cfg, key)!r}: {why}")
-
-    need(cfg["method"]["name"] in METHODS, "method.name", f"unknown method, expected {METHODS}")
-    need(cfg["env"]["reward"] in REWARDS, "env.reward", f"unknown reward, expected {REWARDS}")
-    need(cfg["train"]["episodes"] > 0, "train.episodes", "must be positive")
-    need(cfg["train"]["checkpoint_every"] > 0, "train.checkpoint_every", "must be positive")
-    need(cfg["test"]["episodes"] > 0, "test.episodes", "must be positive")
-    need(cfg["env"]["lap_length_m"] > 0, "env.lap_length_m", "must be positive")
-    need(cfg["threads"] > 0, "threads", "must be positive")
-    agent = cfg["agent"]
-    need(agent["lr"] > 0, "agent.lr", "must be positive")
-    need(0 <= agent["gamma"] < 1, "agent.gamma", "must be in [0, 1)")
-    need(agent["batch_size"] > 0, "agent.batch_size", "must be positive")
-    need(
-        not agent["two_memories"] or agent["batch_size"] % 2 == 0,
-        "agent.batch_size",
-        "must be even with two memories (half from each)",
-    )
-    need(agent["memory_size"] >= agent["batch_size"], "agent.memory_size", "smaller than a batch")
-    need(agent["target_update_every"] > 0, "agent.target_update_every", "must be positive")
-    eps = agent["epsilon"]
-    need(
-        eps["schedule"] in EPSILON_SCHEDULES,
-        "agent.epsilon.schedule",
-        f"expected one of {EPSILON_SCHEDULES}",
-    )
-    need(0 < eps["decay"] <= 1, "agent.epsilon.decay", "must be in (0, 1]")
-    need(0 <= eps["floor"] <= eps["start"] <= 1, "agent.epsilon.floor", "need 0<=floor<=start<=1")
-    try:
-        validate_env(merged(ENV_DEFAULTS, cfg["env"]))
-    except ValueError as exc:
-        message = str(exc)
-        raise ConfigError(message if message.startswith("env") else f"env.{message}") from None
-
-
-def _get(cfg: dict[str, Any], dotted: str) -> Any:
-    for part in dotted.split("."):
-        cfg = cfg[part]
+def validate(cfg: Config) -> Config:
+    """Refuse, in one line naming the key, any value a run cannot be made with."""
+    for part in ("agent", "method", "train", "test", "tracking"):
+        check_fields(getattr(cfg, part), f"{part}.")
+    check_fields(cfg, recurse=False)  # seed, threads; env below, with its cross-key rules
+    agent = cfg.agent
+    if agent.two_memories and agent.batch_size % 2:
+        fail("agent.batch_size", agent.batch_size, "must be even with two memories (8 + 8)")
+    if agent.memory_size < agent.batch_size:
+        fail("agent.memory_size", agent.memory_size, "smaller than a batch")
+    if agent.epsilon.floor > agent.epsilon.start:
+        fail("agent.epsilon.floor", agent.epsilon.floor, "must not exceed agent.epsilon.start")
+    check_name("tracking.experiment", cfg.tracking.experiment)
+    check_name("experiment_name", cfg.experiment_name)
+    check_env_config(cfg.env, "env.")
     return cfg
+
+
+__all__ = [
+    "AgentConfig",
+    "Config",
+    "ConfigError",
+    "EnvConfig",
+    "EpsilonConfig",
+    "MethodConfig",
+    "TestConfig",
+    "TrackingConfig",
+    "TrainConfig",
+    "validate",
+]

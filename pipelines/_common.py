@@ -28,20 +28,34 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-import pipelines.schema  # noqa: F401  (registers the structured config)
+import pipelines.schema  # noqa: F401  (registers the structured configs)
 from lcbench import tracking
-from lcbench.config import ConfigError, validate
+from lcbench.compat import failed_job_exception
+from lcbench.config import Config, validate
+from lcbench.errors import ConfigError
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+def _conf_dir() -> Path:
+    """conf/ as the wheel ships it (pipelines/conf), else at the root of a source checkout."""
+    packaged = Path(__file__).resolve().parent / "conf"
+    return packaged if packaged.is_dir() else Path(__file__).resolve().parents[1] / "conf"
+
+
+CONF_DIR = _conf_dir()
 log = logging.getLogger("lcbench")
 EXIT_BAD_INPUT = 2
 STATUS_FILE = ".lcbench_status.json"  # in each sweep job's output dir, read by sweep_summary
-# conf/hydra/launcher/*.yaml are complete launcher configs that share their names with the
-# plugins' schemas (DESIGN.md fixes the names); Hydra still validates them against the schemas.
-warnings.filterwarnings("ignore", message="(?s).*is validated against ConfigStore schema")
-os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-for noisy in ("torchrl", "mlflow", "alembic"):  # INFO chatter (store creation, buffer init)
-    logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def quiet_dependencies() -> None:
+    """Keep the dependencies' chatter out of the console and the logs (idempotent): INFO lines
+    of TorchRL, MLflow and alembic, MLflow's artifact progress bars, and Hydra's warning that
+    conf/hydra/launcher/*.yaml (complete configs named as the plugins' schemas) are validated
+    against those schemas."""
+    warnings.filterwarnings("ignore", message="(?s).*is validated against ConfigStore schema")
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    for noisy in ("torchrl", "mlflow", "alembic"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 class BadInput(Exception):
@@ -76,12 +90,18 @@ def one_line(exc: BaseException) -> str:
     return message[:400]
 
 
-def to_container(cfg: DictConfig) -> dict:
-    """The resolved config as plain dicts (what lcbench takes), validated."""
-    container = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
-    container.pop("hydra", None)
-    validate(container)
-    return container
+def to_config(cfg: DictConfig) -> Config:
+    """The composed config as the typed `Config` lcbench takes, validated."""
+    return validate(OmegaConf.to_object(cfg))
+
+
+def compose_config(config_name: str, overrides: list[str]) -> DictConfig:
+    """`config_name` (a conf/ file or a registered schema) composed with `overrides`, inside a
+    running Hydra app or outside one."""
+    if GlobalHydra.instance().is_initialized():
+        return compose(config_name, overrides=list(overrides))
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose(config_name, overrides=list(overrides))
 
 
 def precheck(
@@ -90,13 +110,14 @@ def precheck(
     """Compose `config_name` with the command line's overrides and check it before Hydra
     starts the job, so a typo, a bad group option or a bad value gives one line and exit
     status 2 instead of Hydra's multi-line report. `check` defaults to the run schema's."""
+    quiet_dependencies()
     if any(a.startswith("-") for a in argv):
         return  # --multirun sweeps, --help, --cfg ...: Hydra handles them (and reports a point)
     overrides = [a for a in argv if not a.startswith(("hydra.", "hydra/", "+hydra", "~hydra"))]
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-            (check or to_container)(compose(config_name, overrides=overrides))
+            (check or to_config)(compose(config_name, overrides=overrides))
     except (HydraException, OmegaConfBaseException, ConfigError, ValueError, BadInput) as exc:
         fail(exc)
     finally:
@@ -110,12 +131,13 @@ def fail(exc: BaseException) -> None:
     sys.exit(EXIT_BAD_INPUT)
 
 
-def run_job(task: Callable[[dict, dict], object], cfg: DictConfig) -> object:
+def run_job(task: Callable[[Config, dict], object], cfg: DictConfig) -> object:
     """Run one job; bad input is one line (and, in a sweep, an exception for Hydra to record)."""
+    quiet_dependencies()
     try:
-        container = to_container(cfg)
+        config = to_config(cfg)
         choices = HydraConfig.get().runtime.choices if HydraConfig.initialized() else {}
-        return task(container, dict(choices))
+        return task(config, dict(choices))
     except (ConfigError, tracking.TrackingError, BadInput, OmegaConfBaseException) as exc:
         message = one_line(exc)
         if isinstance(exc, tracking.TrackingLost) and "rerun" not in message:
@@ -128,11 +150,11 @@ def run_job(task: Callable[[dict, dict], object], cfg: DictConfig) -> object:
         fail(BadInput(message))
 
 
-def open_store(cfg: dict):
-    """(client, experiment id) for the configured store; TrackingError if it is unusable."""
-    uri = tracking.resolve_tracking_uri(cfg["tracking"]["uri"])
+def open_store(cfg: Config):
+    """(client, experiment id, uri) for the configured store; TrackingError if unusable."""
+    uri = tracking.resolve_tracking_uri(cfg.tracking.uri)
     client = tracking.connect(uri)
-    return client, tracking.ensure_experiment(client, cfg["tracking"]["experiment"], uri), uri
+    return client, tracking.ensure_experiment(client, cfg.tracking.experiment, uri), uri
 
 
 class PrepareTracking(Callback):
@@ -171,7 +193,7 @@ class PrepareTracking(Callback):
             "log": str(output_dir / f"{hydra_cfg.job.name}.log"),
         }
         if job_return.status == JobStatus.FAILED:
-            exc = job_return._return_value  # the public getter re-raises it
+            exc = failed_job_exception(job_return)
             record["error"] = one_line(exc) if isinstance(exc, BadInput) else repr(exc)[:400]
         output_dir.mkdir(parents=True, exist_ok=True)
         (output_dir / STATUS_FILE).write_text(json.dumps(record) + "\n")

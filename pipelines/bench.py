@@ -18,41 +18,16 @@ from __future__ import annotations
 
 import platform
 import sys
-from dataclasses import dataclass, field
 
-from hydra import compose, initialize
-from hydra.core.config_store import ConfigStore
-from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
 from lcbench import bench
-from pipelines._common import precheck
-
-
-@dataclass
-class BenchConfig:
-    seed: int = 0
-    env: dict = field(
-        default_factory=dict
-    )  # LaneChange-v0 config overrides, e.g. env.traffic_density=20
-    fast_decisions: int | None = None  # None: a full lap
-    stock_decisions: int | None = None  # None: a full lap
-    highway_decisions: int = 300
-    p_change: float = 0.2  # share of decisions that ask for a lane change
-    train_decisions: int = 300  # DQN training throughput: about this many decisions ...
-    train_episodes: int = 2  # ... over this many (shortened) laps, checkpointed after each
-    train_threads: int = 1  # torch threads of the training section
-
-
-ConfigStore.instance().store(name="bench_schema", node=BenchConfig)
+from pipelines._common import compose_config, precheck
+from pipelines.schema import BenchConfig
 
 
 def load_config(overrides: list[str]) -> BenchConfig:
-    if GlobalHydra.instance().is_initialized():  # e.g. left so by another entry point in-process
-        GlobalHydra.instance().clear()
-    with initialize(version_base="1.3", config_path=None):
-        cfg = compose(config_name="bench_schema", overrides=overrides)
-    return OmegaConf.to_object(cfg)
+    return OmegaConf.to_object(compose_config("bench_schema", overrides))
 
 
 def run(c: BenchConfig, out=print) -> None:

@@ -15,34 +15,35 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from lcbench.agents.stages import evaluate_stage, find_finished_train_run
-from lcbench.config import LEARNING_METHODS
+from lcbench.config import Config
+from lcbench.names import LEARNING_METHODS
+from lcbench.stages import evaluate_stage, find_finished_train_run
 from lcbench.tracking import run_labels
-from pipelines._common import BadInput, open_store, precheck, run_job, summarized_sweep
+from pipelines._common import CONF_DIR, BadInput, open_store, precheck, run_job, summarized_sweep
 
 log = logging.getLogger("lcbench")
 
 
-def evaluate(cfg: dict, choices: dict) -> dict:
+def evaluate(cfg: Config, choices: dict) -> dict:
     client, experiment_id, uri = open_store(cfg)
-    train_run_id = cfg["test"]["train_run_id"]
-    if train_run_id is None and cfg["method"]["name"] in LEARNING_METHODS:
+    train_run_id = cfg.test.train_run_id
+    if train_run_id is None and cfg.method.name in LEARNING_METHODS:
         run = find_finished_train_run(client, experiment_id, cfg)
         if run is None:
             raise BadInput(
-                f"no finished train run of method={cfg['method']['name']} seed={cfg['seed']}"
+                f"no finished train run of method={cfg.method.name} seed={cfg.seed}"
                 f" with this config in {uri}; run pipelines.train first or set test.train_run_id"
             )
         train_run_id = run.info.run_id
     labels = run_labels(cfg, env_name=choices.get("env") or "custom")
     test = evaluate_stage(
-        cfg, client, experiment_id, labels, train_run_id=train_run_id, progress=cfg["progress"]
+        cfg, client, experiment_id, labels, train_run_id=train_run_id, progress=cfg.progress
     )
     log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
     return {"tracking_uri": uri, "test": {"run_id": test.run_id, "summary": test.summary}}
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _hydra_main(cfg: DictConfig) -> dict:
     return run_job(evaluate, cfg)
 

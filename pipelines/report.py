@@ -10,14 +10,11 @@ import logging
 import sys
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from lcbench import tracking
 from lcbench.report.build import ReportConfig, build_report, check_report_config
-from pipelines._common import fail, precheck
-
-ConfigStore.instance().store(name="report_schema", node=ReportConfig)
+from pipelines._common import CONF_DIR, fail, precheck
 
 log = logging.getLogger("lcbench.report")
 
@@ -29,7 +26,7 @@ def typed(cfg: DictConfig) -> ReportConfig:
     return report_cfg
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="report")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="report")
 def _hydra_main(cfg: DictConfig) -> None:
     try:
         result = build_report(typed(cfg))

@@ -11,33 +11,17 @@ import json
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from lcbench.report.build import ReportConfig
-from pipelines._common import BadInput, precheck
+from pipelines._common import CONF_DIR, BadInput, compose_config, precheck
+from pipelines.schema import ReproduceConfig
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-EXPERIMENTS = sorted(p.stem for p in (REPO_ROOT / "conf" / "experiment").glob("*.yaml"))
-LAUNCHERS = sorted(p.stem for p in (REPO_ROOT / "conf" / "hydra" / "launcher").glob("*.yaml"))
-
-
-@dataclass
-class ReproduceConfig:
-    experiments: list[str] = field(default_factory=lambda: ["paper_table", "reward_ablation"])
-    jobs: int = -1
-    launcher: str = "joblib"
-    train_overrides: list[str] = field(default_factory=list)
-    report: bool = True
-    report_overrides: list[str] = field(default_factory=list)
-    timing_file: str | None = None
-
-
-ConfigStore.instance().store(name="reproduce_schema", node=ReproduceConfig)
+EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
+LAUNCHERS = sorted(p.stem for p in (CONF_DIR / "hydra" / "launcher").glob("*.yaml"))
 
 
 def check(cfg: ReproduceConfig) -> None:
@@ -50,6 +34,11 @@ def check(cfg: ReproduceConfig) -> None:
         raise BadInput(f"launcher: unknown {cfg.launcher!r}; allowed: {', '.join(LAUNCHERS)}")
     if cfg.jobs < 1 and cfg.jobs != -1:
         raise BadInput(f"jobs: must be >= 1 or -1, got {cfg.jobs}")
+
+
+def report_config(overrides: list[str]) -> ReportConfig:
+    """The report stage's config as Hydra composes it from conf/report.yaml and `overrides`."""
+    return OmegaConf.to_object(compose_config("report", overrides))
 
 
 def typed(cfg) -> ReproduceConfig:
@@ -69,13 +58,13 @@ def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
 def run_stage(name: str, command: list[str]) -> tuple[int, float]:
     print(f"\n=== {name}: {' '.join(command[1:])}", flush=True)
     start = time.perf_counter()
-    code = subprocess.call(command, cwd=REPO_ROOT)
+    code = subprocess.call(command)
     seconds = time.perf_counter() - start
     print(f"=== {name}: exit {code} after {seconds / 60:.1f} min", flush=True)
     return code, seconds
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="reproduce")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="reproduce")
 def _hydra_main(raw) -> None:
     cfg = typed(raw)
     timings: dict[str, dict] = {}
@@ -93,10 +82,7 @@ def _hydra_main(raw) -> None:
         if code != 0:
             failed.append("report")
     timings["total"] = {"wall_s": round(time.perf_counter() - total_start, 1)}
-    out_dir = Path(ReportConfig().out_dir)
-    for override in cfg.report_overrides:
-        if override.startswith("out_dir="):
-            out_dir = Path(override.split("=", 1)[1])
+    out_dir = Path(report_config(cfg.report_overrides).out_dir)
     timing_file = Path(cfg.timing_file) if cfg.timing_file else out_dir / "reproduce_timing.json"
     timing_file.parent.mkdir(parents=True, exist_ok=True)
     timing_file.write_text(json.dumps(timings, indent=2) + "\n")

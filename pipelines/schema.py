@@ -1,7 +1,57 @@
-"""Registers lcbench's run schema (lcbench.config.Config) in Hydra's ConfigStore."""
+"""Every structured-config schema of the entry points, registered in Hydra's ConfigStore here.
+
+`lcbench_schema` (a run, `lcbench.config.Config`), `report_schema`, `reproduce_schema`,
+`bench_schema`, and the `reward` group: one option per reward variant of
+`lcbench.env.reward.REWARD_VARIANTS`, so a variant needs no YAML file of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 from hydra.core.config_store import ConfigStore
 
 from lcbench.config import Config
+from lcbench.env.reward import REWARD_VARIANTS
+from lcbench.report.build import ReportConfig
 
-ConfigStore.instance().store(name="lcbench_schema", node=Config)
+
+@dataclass
+class ReproduceConfig:
+    """`python -m pipelines.reproduce`: which sweeps, how many jobs, then the report."""
+
+    experiments: list[str] = field(default_factory=lambda: ["paper_table", "reward_ablation"])
+    jobs: int = -1  # parallel training jobs (joblib); -1: one per core
+    launcher: str = "joblib"  # any conf/hydra/launcher option, e.g. submitit_slurm
+    train_overrides: list[str] = field(default_factory=list)  # added to every sweep point
+    report: bool = True
+    report_overrides: list[str] = field(default_factory=list)  # e.g. [out_dir=/tmp/report]
+    timing_file: str | None = None  # null: <report out_dir>/reproduce_timing.json
+
+
+@dataclass
+class BenchConfig:
+    """`python -m pipelines.bench` (`make bench`)."""
+
+    seed: int = 0
+    env: dict = field(default_factory=dict)  # LaneChange-v0 config overrides
+    fast_decisions: int | None = None  # None: a full lap
+    stock_decisions: int | None = None  # None: a full lap
+    highway_decisions: int = 300
+    p_change: float = 0.2  # share of decisions that ask for a lane change
+    train_decisions: int = 300  # DQN training throughput: about this many decisions ...
+    train_episodes: int = 2  # ... over this many (shortened) laps, checkpointed after each
+    train_threads: int = 1  # torch threads of the training section
+
+
+def register() -> None:
+    store = ConfigStore.instance()
+    store.store(name="lcbench_schema", node=Config)
+    store.store(name="report_schema", node=ReportConfig)
+    store.store(name="reproduce_schema", node=ReproduceConfig)
+    store.store(name="bench_schema", node=BenchConfig)
+    for variant in REWARD_VARIANTS:
+        store.store(group="reward", name=variant, package="env", node={"reward": variant})
+
+
+register()

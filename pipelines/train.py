@@ -16,38 +16,38 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from lcbench.agents.stages import evaluate_stage, train_stage
-from pipelines._common import open_store, precheck, run_job, summarized_sweep
+from lcbench.config import Config
+from lcbench.stages import evaluate_stage, train_stage
+from lcbench.tracking import run_labels
+from pipelines._common import CONF_DIR, open_store, precheck, run_job, summarized_sweep
 
 log = logging.getLogger("lcbench")
 
 
-def train_and_test(cfg: dict, choices: dict) -> dict:
+def train_and_test(cfg: Config, choices: dict) -> dict:
     client, experiment_id, uri = open_store(cfg)
     labels = _labels(cfg, choices)
     result = {"tracking_uri": uri}
-    train = train_stage(cfg, client, experiment_id, labels, progress=cfg["progress"])
+    train = train_stage(cfg, client, experiment_id, labels, progress=cfg.progress)
     result["train"] = {"run_id": train.run_id, "status": train.status, "timing": train.timing}
     if train.status == "finished":
         log.info("train run %s finished: %s", train.run_id, json.dumps(train.timing))
     elif train.status == "skipped":
         log.info("train run %s already finished; skipped", train.run_id)
-    if cfg["train"]["test_after"]:
+    if cfg.train.test_after:
         test = evaluate_stage(
-            cfg, client, experiment_id, labels, train_run_id=train.run_id, progress=cfg["progress"]
+            cfg, client, experiment_id, labels, train_run_id=train.run_id, progress=cfg.progress
         )
         result["test"] = {"run_id": test.run_id, "status": test.status, "summary": test.summary}
         log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
     return result
 
 
-def _labels(cfg: dict, choices: dict) -> dict:
-    from lcbench.tracking import run_labels
-
+def _labels(cfg: Config, choices: dict) -> dict:
     return run_labels(cfg, env_name=choices.get("env") or "custom")
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _hydra_main(cfg: DictConfig) -> dict:
     return run_job(train_and_test, cfg)
 

@@ -7,24 +7,23 @@ import io
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from lcbench import tracking
 from lcbench.agents.dqn import DQNAgent, train_dqn
 from lcbench.agents.envs import make_gym_env
 from lcbench.agents.evaluate import run_episodes
 from lcbench.agents.policies import BASELINES, greedy_policy
 from lcbench.config import Config
+from lcbench.names import EPISODE_METRICS
 
 
-def _cfg(episodes: int = 3, lap: float = 150.0) -> dict:
-    cfg = OmegaConf.to_container(OmegaConf.structured(Config))
-    cfg["env"].update(lap_length_m=lap, traffic_core="fast")
-    cfg["agent"].update(memory_size=500)
-    cfg["agent"]["epsilon"]["decay"] = 0.99
-    cfg["train"].update(episodes=episodes, checkpoint_every=1)
-    cfg["seed"] = 7
+def _cfg(episodes: int = 3, lap: float = 150.0) -> Config:
+    cfg = Config()
+    cfg.env.lap_length_m, cfg.env.traffic_core = lap, "fast"
+    cfg.agent.memory_size = 500
+    cfg.agent.epsilon.decay = 0.99
+    cfg.train.episodes, cfg.train.checkpoint_every = episodes, 1
+    cfg.seed = 7
     return cfg
 
 
@@ -40,7 +39,7 @@ def _roll(env, episode: int, steps: int = 12):
 
 def test_reset_with_a_seed_fixes_the_traffic():
     """highway-env has had seeding bugs: an episode must not depend on what ran before it."""
-    env_cfg = _cfg()["env"]
+    env_cfg = _cfg().env
     env = make_gym_env(env_cfg, run_seed=3, stage="train")
     first = _roll(env, episode=5)
     _roll(env, episode=6)
@@ -70,7 +69,7 @@ def test_same_config_and_seed_give_identical_episodes_and_resume_matches():
     assert [r["episode"] for r in records] == [0, 1, 2]
     assert agent.updates > 0 and timing["decisions"] == sum(r["decisions"] for r in records)
     assert set(timing) >= {"decisions_per_s", "update_ms", "share_simulation", "share_update"}
-    assert all(set(tracking.EPISODE_METRICS["train"]) <= set(r) for r in records)
+    assert all(set(EPISODE_METRICS["train"]) <= set(r) for r in records)
     _, again, _, _ = _train(cfg)
     assert again == records
     # resume from the checkpoint after episode 1: episode 2 comes out exactly the same
@@ -98,7 +97,7 @@ def test_reloaded_checkpoint_picks_the_same_greedy_actions():
         expected = agent.actor(td)["action"].tolist()
     policy = greedy_policy(final["q_network"])
     assert [policy(o) for o in obs] == expected
-    reloaded = DQNAgent(cfg["agent"])
+    reloaded = DQNAgent(cfg.agent)
     reloaded.load_state_dict(final["agent"])
     with torch.no_grad():
         assert reloaded.actor(td.clone())["action"].tolist() == expected
@@ -108,8 +107,8 @@ def test_reloaded_checkpoint_picks_the_same_greedy_actions():
 @pytest.mark.parametrize("name", sorted(BASELINES))
 def test_baselines_drive_a_lap(name):
     cfg = _cfg()
-    cfg["env"]["rules"]["enabled"] = name == "rules_only"
-    env = make_gym_env(cfg["env"], run_seed=0, stage="test")
+    cfg.env.rules.enabled = name == "rules_only"
+    env = make_gym_env(cfg.env, run_seed=0, stage="test")
     policy = BASELINES[name](env)
     obs, info = env.reset()
     actions, done = [], False
@@ -123,14 +122,14 @@ def test_baselines_drive_a_lap(name):
 
 
 def test_test_episodes_carry_every_metric_the_report_reads():
-    records = run_episodes(_cfg()["env"], BASELINES["keep_lane"], 0, 2, progress=False)
+    records = run_episodes(_cfg().env, BASELINES["keep_lane"], 0, 2, progress=False)
     assert [r["episode"] for r in records] == [0, 1]
-    assert all(set(tracking.EPISODE_METRICS["test"]) <= set(r) for r in records)
+    assert all(set(EPISODE_METRICS["test"]) <= set(r) for r in records)
 
 
 def test_one_uniform_buffer_trains_too():
     cfg = _cfg(episodes=2)
-    cfg["agent"]["two_memories"] = False
+    cfg.agent.two_memories = False
     agent, records, _, _ = _train(cfg)
     assert list(agent.memory.buffers) == ["all"]
     assert len(agent.memory) == sum(r["decisions"] for r in records)

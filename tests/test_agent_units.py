@@ -13,6 +13,7 @@ from lcbench.agents.envs import episode_seed
 from lcbench.agents.epsilon import epsilon_report, epsilon_staged, make_schedule
 from lcbench.agents.network import LaneChangeQNet, make_actor
 from lcbench.agents.replay import TRANSITION_KEYS, Memory
+from lcbench.config import AgentConfig, EpsilonConfig
 
 
 def test_network_has_the_paper_layer_shapes():
@@ -57,10 +58,10 @@ def test_staged_epsilon_schedule_uses_the_codes_floors():
     assert epsilon_staged(20_000, episode=70) == pytest.approx(0.99985**20_000)
     assert epsilon_staged(30_000, episode=70) == 0.03
     assert epsilon_staged(100, episode=0) == pytest.approx(0.99985**100)
-    cfg = {"schedule": "staged", "start": 1.0, "decay": 0.99985, "floor": 0.03}
-    cfg["staged_floors"] = [[40.0, 0.3], [70.0, 0.1]]
+    cfg = EpsilonConfig(schedule="staged", staged_floors=[[40.0, 0.3], [70.0, 0.1]])
     assert make_schedule(cfg)(20_000, 50) == 0.1
-    assert make_schedule({**cfg, "schedule": "report"})(20_000, 50) == pytest.approx(0.0498, 1e-2)
+    cfg.schedule = "report"
+    assert make_schedule(cfg)(20_000, 50) == pytest.approx(0.0498, 1e-2)
 
 
 def _transition(i: int, action: int) -> TensorDict:
@@ -150,12 +151,9 @@ def test_unfolded_convolutions_equal_torch_convolutions():
 
 
 def test_updates_train_the_acting_network_and_copy_the_target_every_10():
-    from omegaconf import OmegaConf
-
     from lcbench.agents.dqn import DQNAgent
-    from lcbench.config import Config
 
-    agent = DQNAgent(OmegaConf.to_container(OmegaConf.structured(Config))["agent"])
+    agent = DQNAgent(AgentConfig())
     for i in range(40):
         agent.memory.add(_transition(i, action=i % 3))
     online = agent.actor.module[0].module.head[4].weight
@@ -177,13 +175,11 @@ def _grads_of(loss_module, loss) -> list[torch.Tensor]:
 
 
 def test_lean_loss_is_bitwise_torchrls_dqn_loss_also_after_updates_and_a_reload():
-    from omegaconf import OmegaConf
     from torchrl.objectives import DQNLoss
 
     from lcbench.agents.dqn import DQNAgent
-    from lcbench.config import Config
 
-    agent_cfg = OmegaConf.to_container(OmegaConf.structured(Config))["agent"]
+    agent_cfg = AgentConfig()
     agent = DQNAgent(agent_cfg)
     for i in range(40):
         transition = _transition(i, action=i % 3)
@@ -211,7 +207,7 @@ def test_lean_loss_is_bitwise_torchrls_dqn_loss_also_after_updates_and_a_reload(
     check(reloaded)
     assert len(list(reloaded.loss.parameters())) == 12  # the target copy is not trained
     stock = DQNLoss(make_actor(), delay_value=True, action_space="categorical")
-    stock.make_value_estimator(gamma=agent_cfg["gamma"])
+    stock.make_value_estimator(gamma=agent_cfg.gamma)
     assert list(reloaded.loss.state_dict()) == list(stock.state_dict())  # checkpoints unchanged
 
 

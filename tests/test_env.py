@@ -29,7 +29,7 @@ def scene(env: LaneChangeEnv, ego_lane: int, ego_speed: float, cars) -> None:
     ego.target_lane_index = ("0", "1", ego_lane)
     ego.on_state_update()
     env.traffic.place([(200.0 + dx, lane, speed, speed) for dx, lane, speed in cars])
-    env._observation = env._observe()
+    env.observation_type.observe()
 
 
 # --------------------------------------------------------------------------- spaces and wrappers
@@ -77,7 +77,7 @@ def test_environment_observation_matches_encoding_of_its_scene():
     env = make(traffic_core="highway_env")
     env.reset(seed=1)
     scene(env, ego_lane=2, ego_speed=20.0, cars=[(20.0, 2, 15.0), (-10.0, 0, 10.0)])
-    obs = env._observation
+    obs = env.observation
     assert obs["grid"][28:32, 2] == pytest.approx(20.0 / MPH / 100)
     assert obs["grid"][17:21, 2] == pytest.approx(-15.0 / MPH / 100)
     assert obs["grid"][32:36, 0] == pytest.approx(-10.0 / MPH / 100)
@@ -272,7 +272,12 @@ def test_episode_video_helper_writes_a_file(tmp_path, monkeypatch):
     from lcbench.env.video import record_episode
 
     path = record_episode(
-        lambda obs: 0, tmp_path / "lap.gif", config=SHORT, seed=0, max_seconds=3.0, fps=5
+        lambda env: lambda obs: 0,
+        tmp_path / "lap.gif",
+        config=SHORT,
+        seed=0,
+        max_seconds=3.0,
+        fps=5,
     )
     assert path.exists() and path.stat().st_size > 1000
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import socket
@@ -16,8 +17,8 @@ from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf.errors import ConfigAttributeError, ValidationError
 
 from lcbench.config import ConfigError
-from lcbench.env.config import DEFAULTS
-from pipelines._common import CONF_DIR, to_container
+from lcbench.env import EnvConfig
+from pipelines._common import CONF_DIR, to_config
 
 REPO = Path(__file__).resolve().parents[1]
 # conf/hydra/launcher/*.yaml share their names with the launcher plugins' schemas, on purpose
@@ -26,7 +27,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:(?s).*is validated against Confi
 
 def _compose(*overrides: str) -> dict:
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return to_container(compose("config", overrides=list(overrides)))
+        return dataclasses.asdict(to_config(compose("config", overrides=list(overrides))))
 
 
 @pytest.mark.parametrize(
@@ -63,7 +64,7 @@ def test_reward_group_sets_the_env_reward(reward):
 def test_env_keys_are_the_contract_names():
     for env in ("udacity", "smoke", "dense", "sparse"):
         cfg = _compose(f"env={env}")
-        assert set(cfg["env"]) == set(DEFAULTS), env
+        assert set(cfg["env"]) == {f.name for f in dataclasses.fields(EnvConfig)}, env
     assert _compose("env=smoke")["env"]["lap_length_m"] == 300.0
 
 
@@ -107,10 +108,10 @@ def test_experiments_compose_with_their_sweeps():
             ValidationError,
             "Value 'abc' of type 'str' could not be converted to Float",
         ),
-        ("agent.lr=0", ConfigError, "agent.lr=0.0: must be positive", None, None),
-        ("train.episodes=0", ConfigError, "train.episodes=0: must be positive", None, None),
-        ("env.reward=nope", ConfigError, "env.reward='nope': unknown reward", None, None),
-        ("env.lanes_count=4", ConfigError, "only 3 lanes are supported", None, None),
+        ("agent.lr=0", ConfigError, "agent.lr=0.0: must be in (0, 1]", None, None),
+        ("train.episodes=0", ConfigError, "train.episodes=0: must be in [1, 100000]", None, None),
+        ("env.reward=nope", ConfigError, "env.reward='nope': expected one of paper", None, None),
+        ("env.lanes_count=4", ConfigError, "env.lanes_count=4: only 3 is supported", None, None),
     ],
 )
 def test_bad_values_fail_at_composition(override, error, message, cause, cause_message):
@@ -141,8 +142,8 @@ def _cli(*args: str, env: dict | None = None, timeout: float = 120):
     [
         (["method=nope"], "Could not find 'method/nope'"),
         (["reward=nope"], "Could not find 'reward/nope'"),
-        (["train.episodes=-1"], "train.episodes=-1: must be positive"),
-        (["agent.lr=0"], "agent.lr=0.0: must be positive"),
+        (["train.episodes=-1"], "train.episodes=-1: must be in [1, 100000]"),
+        (["agent.lr=0"], "agent.lr=0.0: must be in (0, 1]"),
         (["agent.lrr=1"], "Key 'lrr' not in 'AgentConfig'"),
     ],
 )

@@ -18,8 +18,8 @@ import torch.nn.functional as F
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
-from lcbench.agents import load_greedy_policy
 from lcbench.env import LaneChangeEnv
+from lcbench.stages import load_greedy_policy
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -50,7 +50,7 @@ METHODS = ["dqn", "rule_dqn", "rules_only", "keep_lane", "mobil"]
 
 
 def _q_values(state: dict, obs: dict) -> torch.Tensor:
-    """PAPER.md's network written out with plain convolutions on the checkpoint's weights: not
+    """docs/paper.md's network written out with plain convolutions on the checkpoint's weights: not
     the network class's own forward (unfolded windows) and not TorchRL's actor."""
 
     def w(name: str) -> torch.Tensor:

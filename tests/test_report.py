@@ -10,7 +10,9 @@ import csv
 import os
 import subprocess
 import sys
+from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
 import pandas as pd
 import pytest
@@ -176,6 +178,16 @@ def store(tmp_path_factory):
         bad,
         status="FAILED",
     )
+    # The test stage's clip, logged by rule_dqn seed 1 only: the report must find that one.
+    clip_run = client.search_runs(
+        [exp_id],
+        "tags.`lcbench.method` = 'rule_dqn' and "
+        "tags.`lcbench.stage` = 'test' and tags.`lcbench.seed` = '1'",
+    )[0].info.run_id
+    gif = root / "test_lap.gif"
+    frames = [np.full((8, 12, 3), 40 * k, dtype=np.uint8) for k in range(4)]
+    imageio.mimsave(gif, frames, duration=100, loop=0)
+    client.log_artifact(clip_run, str(gif), "video")
     # A step logged twice (resume): the later value counts.
     rid = client.search_runs(
         [exp_id],
@@ -207,7 +219,7 @@ def report(store, tmp_path_factory):
         out_dir=str(out),
         progress=False,
         bootstrap=BootstrapConfig(n_resamples=2000, seed=0),
-        gif=GifConfig(enabled=True, seconds=3.0),
+        gif=GifConfig(enabled=True),
     )
     return build_report(cfg)
 
@@ -400,8 +412,10 @@ def test_html_is_self_contained(report):
     assert "data:image/gif;base64," in page
     assert "<script" not in page and "<link" not in page and 'src="http' not in page
     assert "Does rule-based DQN beat DQN?" in page
-    # The fixture has no checkpoint, so the clip must say it is the fallback.
-    assert "FALLBACK" in page and "FALLBACK" in report.gif_note
+    # The clip is the GIF rule_dqn seed 1's test run logged, byte for byte.
+    assert "Rule-based DQN, seed 1" in report.gif_note and "Rule-based DQN, seed 1" in page
+    logged = Path(report.data.tracking_uri.removeprefix("sqlite:///")).parent / "test_lap.gif"
+    assert (report.out_dir / "figures" / "test_lap.gif").read_bytes() == logged.read_bytes()
     assert "older duplicate run" in page
     # Train lane changes 60-ep+s (dqn), 50-ep+s (rule_dqn) over episodes 0..9, seeds 0..2.
     assert "DQN 56.5 / 31.0; Rule-based DQN 46.5 / 8.9; Rules only n/a / 5.0" in page

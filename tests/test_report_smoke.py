@@ -1,7 +1,7 @@
 """End to end: the real train pipeline at smoke scale into a temp store, then the report.
 
 Slow (a minute or two on two cores): three short runs, then a report that must find them,
-including a real rule-based DQN policy for the test-lap clip (not the fallback).
+including the test-lap clip the rule-based DQN test run logged.
 """
 
 from __future__ import annotations
@@ -54,7 +54,6 @@ def test_report_from_smoke_pipeline(tmp_path):
             "pipelines.report",
             "experiment_name=smoke",
             f"out_dir={out}",
-            "gif.seconds=5",
             "bootstrap.n_resamples=500",
         ],
         uri,
@@ -93,6 +92,15 @@ def test_report_from_smoke_pipeline(tmp_path):
         ("paper", "off"),
     }
     page = (out / "index.html").read_text()
-    assert "FALLBACK" not in page and "Greedy policy of rule_dqn training run" in page
+    # the clip is the GIF rule_dqn's test run logged (the smoke experiment sets test.video)
+    (rule_test,) = client.search_runs(
+        [exp.experiment_id],
+        "tags.`lcbench.method` = 'rule_dqn' and tags.`lcbench.stage` = 'test'",
+    )
+    assert f"Rule-based DQN, seed 0 (test run {rule_test.info.run_id}" in page
+    logged = Path(
+        client.download_artifacts(rule_test.info.run_id, "video/test_lap.gif", str(tmp_path))
+    )
+    assert (out / "figures" / "test_lap.gif").read_bytes() == logged.read_bytes()
     for rel in ("figures/test_lap.gif", "figures/training_curves.png", "paper_table.tex"):
         assert (out / rel).stat().st_size > 0

@@ -7,8 +7,6 @@ Q-value is a known number whatever the observation.
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -48,7 +46,7 @@ def batch(actions, rewards, terminated) -> TensorDict:
 
 
 def agent(**overrides) -> DQNAgent:
-    cfg = dataclasses.asdict(AgentConfig(gamma=GAMMA, **overrides))
+    cfg = AgentConfig(gamma=GAMMA, **overrides)
     torch.manual_seed(0)
     a = DQNAgent(cfg)
     net = a.actor.module[0].module

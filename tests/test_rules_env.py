@@ -35,7 +35,7 @@ def scene(env: LaneChangeEnv, ego_lane: int, ego_speed: float, cars=()) -> None:
     ego.target_lane_index = ("0", "1", ego_lane)
     ego.on_state_update()
     env.traffic.place([(EGO_X + dx, lane, speed, speed) for dx, lane, speed in cars])
-    env._observation = env._observe()
+    env.observation_type.observe()
 
 
 class Recorder:

@@ -1,4 +1,4 @@
-"""The rule filter on its own, against arithmetic written out here (PAPER.md's rule).
+"""The rule filter on its own, against arithmetic written out here (docs/paper.md's rule).
 
 The ego is predicted along a path from its lateral position to the target lane's centre, reached
 30 m further on (smooth: zero slope at both ends), at its present speed; the cars of the target

@@ -11,8 +11,8 @@ from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
-from lcbench.agents.policies import _idm, mobil_policy, rules_only_policy
-from lcbench.env import LaneChangeEnv
+from lcbench.agents.policies import mobil_policy, rules_only_policy
+from lcbench.env import LaneChangeEnv, idm
 
 KEEP, RIGHT, LEFT = 0, 1, 2
 EGO_X = 200.0
@@ -98,7 +98,7 @@ def test_idm_is_highway_envs_on_a_hand_built_pair(v, v0, gap, v_front):
     if gap is not None:
         leader = IDMVehicle(road, lane.position(100.0 + gap, 0), speed=v_front, target_speed=25)
     expected = hand_idm(v, v0, gap, v_front)
-    assert _idm(v, v0, gap, v_front) == pytest.approx(expected, rel=1e-12)
+    assert idm.acceleration(v, v0, gap, v_front) == pytest.approx(expected, rel=1e-12)
     assert follower.acceleration(follower, leader) == pytest.approx(expected, rel=1e-12)
 
 

@@ -115,7 +115,7 @@ def test_submitit_local_sweep_with_one_invalid_point(run_pipeline, tmp_path):
     summary = proc.stderr[proc.stderr.index("lcbench-train: sweep") :].splitlines()
     assert summary[0].endswith(": 1 of 2 points failed"), summary
     assert summary[1].startswith("  failed #1 agent.lr=0,")
-    assert "bad input: agent.lr=0.0: must be positive" in summary[1]
+    assert "bad input: agent.lr=0.0: must be in (0, 1]" in summary[1]
 
     status = {}
     for path in sweep.rglob(STATUS_FILE):
@@ -124,8 +124,8 @@ def test_submitit_local_sweep_with_one_invalid_point(run_pipeline, tmp_path):
     assert status[0]["status"] == "COMPLETED" and status[1]["status"] == "FAILED"
     assert f"(log: {status[1]['log']})" in summary[1]
     bad_log = open(status[1]["log"]).read()  # the point's own log says why
-    assert "bad input: agent.lr=0.0: must be positive" in bad_log
-    assert "must be positive" not in open(status[0]["log"]).read()
+    assert "bad input: agent.lr=0.0: must be in (0, 1]" in bad_log
+    assert "must be in (0, 1]" not in open(status[0]["log"]).read()
 
     client = MlflowClient(tracking_uri=uri)
     (run,) = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
@@ -153,7 +153,7 @@ def test_evaluate_sweep_summarizes_its_points_too(run_pipeline, tmp_path):
     summary = proc.stderr[proc.stderr.index("lcbench-evaluate: sweep") :].splitlines()
     assert summary[0].endswith(": 1 of 2 points failed"), summary
     assert summary[1].startswith("  failed #0 agent.lr=0,")
-    assert "bad input: agent.lr=0.0: must be positive" in summary[1]
+    assert "bad input: agent.lr=0.0: must be in (0, 1]" in summary[1]
     client = MlflowClient(tracking_uri=uri)
     (run,) = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
     assert run.info.status == "FINISHED" and run.data.params["agent.lr"] == "0.00025"

@@ -122,8 +122,8 @@ def test_no_code_from_data_and_every_torch_load_is_weights_only():
     assert not offences, offences
     # torch.load is called exactly where checkpoints and the Q-network are read back
     assert sorted(torch_loads) == [
-        "lcbench/tracking/__init__.py:Run.load_checkpoint",
-        "lcbench/tracking/__init__.py:load_q_network",
+        "lcbench/tracking/run.py:Run.load_checkpoint",
+        "lcbench/tracking/run.py:load_q_network",
     ]
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
 import subprocess
@@ -13,6 +14,8 @@ import torchrl
 
 from lcbench import tracking
 from lcbench.config import Config
+from lcbench.tracking import identity
+from lcbench.tracking import store as store_module
 
 
 @pytest.fixture(scope="module")
@@ -22,10 +25,8 @@ def store(tmp_path_factory):
     return uri, client, tracking.ensure_experiment(client, "unit", uri)
 
 
-def _cfg() -> dict:
-    from omegaconf import OmegaConf
-
-    return OmegaConf.to_container(OmegaConf.structured(Config))
+def _cfg() -> Config:
+    return Config()
 
 
 def test_tracking_uri_resolution(monkeypatch):
@@ -47,21 +48,21 @@ def test_config_hash_ignores_bookkeeping_keys():
     cfg = _cfg()
     base = tracking.config_hash(cfg)
     changed = _cfg()
-    changed["tracking"]["uri"] = "sqlite:////elsewhere.db"
-    changed["progress"] = False
-    changed["experiment_name"] = "paper_table"
-    changed["test"]["episodes"] = 3
+    changed.tracking.uri = "sqlite:////elsewhere.db"
+    changed.progress = False
+    changed.experiment_name = "paper_table"
+    changed.test.episodes = 3
     assert tracking.config_hash(changed) == base
     assert tracking.config_hash(changed, "test") != tracking.config_hash(cfg, "test")
-    changed["seed"] = 1
+    changed.seed = 1
     assert tracking.config_hash(changed) != base
 
 
 def test_flatten_and_tags():
     cfg = _cfg()
-    flat = tracking.flatten(cfg)
+    flat = tracking.flatten(dataclasses.asdict(cfg))
     assert flat["agent.lr"] == "0.00025" and flat["env.rules.enabled"] == "False"
-    window = cfg["env"]["traffic_window_m"]
+    window = cfg.env.traffic_window_m
     assert isinstance(window, list) and json.loads(flat["env.traffic_window_m"]) == window
     labels = tracking.run_labels(cfg, "udacity")
     tags = tracking.run_tags(cfg, labels, "test", train_run_id="abc")
@@ -91,7 +92,7 @@ def test_provenance_tags_are_the_commit_and_whether_tracked_files_changed(tmp_pa
     (repo / "code.py").write_text("x = 1\n")
     git("add", "code.py")
     git("commit", "-q", "-m", "one")
-    monkeypatch.setattr(tracking, "PROJECT_DIR", repo)
+    monkeypatch.setattr(identity, "PROJECT_DIR", repo)
     tags = tracking.provenance_tags()
     head = git("rev-parse", "HEAD")
     assert tags["lcbench.git_commit"] == head and tags["mlflow.source.git.commit"] == head
@@ -107,7 +108,7 @@ def test_provenance_tags_are_the_commit_and_whether_tracked_files_changed(tmp_pa
 
     plain = tmp_path / "plain"
     plain.mkdir()
-    monkeypatch.setattr(tracking, "PROJECT_DIR", plain)
+    monkeypatch.setattr(identity, "PROJECT_DIR", plain)
     monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path))
     tags = tracking.provenance_tags()
     assert tags["lcbench.git_commit"] == "unknown" and tags["lcbench.git_dirty"] == "false"
@@ -118,8 +119,8 @@ def test_run_logs_batched_episodes_params_and_finds_itself(store):
     cfg = _cfg()
     tags = tracking.run_tags(cfg, tracking.run_labels(cfg), "train")
     run = tracking.start_run(client, exp_id, "r", tags)
-    run.log_config(cfg)
-    run.log_config(cfg)  # a resumed run may log its (identical) config again
+    run.log_config(dataclasses.asdict(cfg))
+    run.log_config(dataclasses.asdict(cfg))  # a resumed run may log its (identical) config again
     records = [{"episode": e, "a": e * 1.5, "b": float("nan")} for e in range(700)]
     run.log_episodes(records, "train", ["a", "b"])  # 700 metrics: needs no split, NaN skipped
     run.log_episodes([{"episode": 700 + e, "a": 1.0, "b": 2.0} for e in range(600)], "train", "ab")
@@ -167,8 +168,8 @@ def test_retry_backs_off_while_database_is_locked(monkeypatch):
     """Pauses double from 0.1 s up to 5 s (jitter fixed at its middle, x1), the last attempt's
     error is raised, and any other error is raised at once."""
     pauses: list[float] = []
-    monkeypatch.setattr(tracking.time, "sleep", pauses.append)
-    monkeypatch.setattr(tracking.random, "random", lambda: 0.5)
+    monkeypatch.setattr(store_module.time, "sleep", pauses.append)
+    monkeypatch.setattr(store_module.random, "random", lambda: 0.5)
     calls = []
 
     def locked_until(n: int):

@@ -1,6 +1,4 @@
 # For smoke runs: the paper's network and update, small memories, quick exploration decay.
-defaults:
-  - dqn_paper
 memory_size: 2000
 epsilon:
   decay: 0.99

@@ -1,4 +1,2 @@
-# Heavier traffic than the default (vehicles per km per lane).
-defaults:
-  - udacity
+# Heavier traffic than the default 10 vehicles per km per lane.
 traffic_density: 30.0

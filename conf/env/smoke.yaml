@@ -1,4 +1,2 @@
 # Tiny lap for CI and tests: same road and traffic, 300 m.
-defaults:
-  - udacity
 lap_length_m: 300.0

@@ -1,4 +1,2 @@
-# Lighter traffic than the default (vehicles per km per lane).
-defaults:
-  - udacity
-traffic_density: 10.0
+# Lighter traffic than the default 10 vehicles per km per lane.
+traffic_density: 5.0

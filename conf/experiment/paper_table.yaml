@@ -1,7 +1,9 @@
 # @package _global_
-# PAPER.md's table: every method, 5 seeds, 100 training and 10 test episodes.
+# docs/paper.md's table: every method, 5 seeds, 100 training and 10 test episodes.
 #   python -m pipelines.train --multirun experiment=paper_table
 experiment_name: paper_table
+test:
+  video: true              # the report shows rule_dqn's first test lap
 hydra:
   sweeper:
     params:

@@ -10,6 +10,8 @@ train:
   checkpoint_every: 1
 test:
   episodes: 2
+  video: true
+  video_seconds: 5
 progress: false
 hydra:
   sweeper:

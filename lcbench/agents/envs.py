@@ -17,22 +17,10 @@ from torchrl.envs import GymWrapper, RewardSum, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 import lcbench  # noqa: F401  (registers lcbench/LaneChange-v0)
-from lcbench.config import env_kwargs
-from lcbench.env import ENV_ID
+from lcbench.env import ENV_ID, EnvConfig
+from lcbench.names import EPISODE_INFO
 
 STAGES = {"train": 0, "test": 1}
-
-# Running episode totals from the env's info, read on every step; the values at the last step
-# of an episode are that episode's metrics.
-EPISODE_INFO = {
-    "avg_speed_mph": "episode_avg_speed_mph",
-    "lane_changes": "episode_lane_changes",
-    "collisions": "episode_collisions",
-    "chain_collisions": "episode_chain_collisions",
-    "rule_vetoes": "episode_rule_vetoes",
-    "decisions": "episode_decisions",
-    "distance_m": "distance_m",
-}
 
 
 def episode_seed(run_seed: int, stage: str, episode: int) -> int:
@@ -66,14 +54,17 @@ class SeededEpisodes(gym.Wrapper):
         return out
 
 
-def make_gym_env(env_cfg: dict, run_seed: int, stage: str, first_episode: int = 0, **kw):
+def make_gym_env(
+    env_cfg: EnvConfig, run_seed: int, stage: str, first_episode: int = 0, **kw
+) -> SeededEpisodes:
     """A plain Gymnasium env (used by the test stage and the non-learning policies)."""
-    env = gym.make(ENV_ID, config=env_kwargs(env_cfg), disable_env_checker=True, **kw)
+    env = gym.make(ENV_ID, config=env_cfg.as_dict(), disable_env_checker=True, **kw)
     return SeededEpisodes(env, run_seed, stage, first_episode)
 
 
 class EpisodeInfoReader(BaseInfoDictReader):
-    """Write the info's running episode totals into one float64 tensor, `episode_stats`.
+    """Write the info's running episode totals (`names.EPISODE_INFO`) into one float64 tensor,
+    `episode_stats`; the values at an episode's last step are that episode's metrics.
 
     One tensor per step keeps the per-step TensorDict cost small (TorchRL's default reader
     also fails on plain Python numbers).
@@ -95,10 +86,10 @@ class EpisodeInfoReader(BaseInfoDictReader):
         return self._spec
 
 
-def make_torchrl_env(env_cfg: dict, run_seed: int, stage: str, first_episode: int = 0):
+def make_torchrl_env(env_cfg: EnvConfig, run_seed: int, stage: str, first_episode: int = 0):
     """TorchRL's GymWrapper around the seeded env, with the episode return summed by
     `RewardSum` (key `episode_reward`); returns (torchrl_env, seeded_gym_env)."""
-    seeded = make_gym_env(env_cfg, run_seed, stage)
+    seeded = make_gym_env(env_cfg, run_seed, stage, first_episode)
     base = GymWrapper(seeded, device="cpu", categorical_action_encoding=True)
     base.set_info_dict_reader(EpisodeInfoReader())
     env = TransformedEnv(base, RewardSum())

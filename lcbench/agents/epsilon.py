@@ -1,8 +1,10 @@
-"""Exploration schedules of PAPER.md: the report's and the published code's."""
+"""Exploration schedules of docs/paper.md: the report's and the published code's."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+
+from lcbench.config import EpsilonConfig
 
 
 def epsilon_report(updates: int, start: float = 1.0, decay: float = 0.99985, floor: float = 0.03):
@@ -26,10 +28,10 @@ def epsilon_staged(
     return max(stage_floor, start * decay**updates)
 
 
-def make_schedule(cfg: dict):
+def make_schedule(cfg: EpsilonConfig):
     """A function (updates, episode) -> epsilon built from `agent.epsilon`."""
-    kw = dict(start=cfg["start"], decay=cfg["decay"], floor=cfg["floor"])
-    if cfg["schedule"] == "staged":
-        floors = [tuple(f) for f in cfg["staged_floors"]]
+    kw = dict(start=cfg.start, decay=cfg.decay, floor=cfg.floor)
+    if cfg.schedule == "staged":
+        floors = [tuple(f) for f in cfg.staged_floors]
         return lambda updates, episode: epsilon_staged(updates, episode, staged_floors=floors, **kw)
     return lambda updates, episode: epsilon_report(updates, **kw)

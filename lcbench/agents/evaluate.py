@@ -6,11 +6,13 @@ from collections.abc import Callable
 
 from tqdm import tqdm
 
-from lcbench.agents.envs import EPISODE_INFO, make_gym_env
+from lcbench.agents.envs import make_gym_env
+from lcbench.env import EnvConfig
+from lcbench.names import EPISODE_INFO, TEST_SUMMARIES
 
 
 def run_episodes(
-    env_cfg: dict,
+    env_cfg: EnvConfig,
     make_policy: Callable[[object], Callable[[dict], int]],
     run_seed: int,
     episodes: int,
@@ -38,12 +40,13 @@ def run_episodes(
 
 
 def summarize(records: list[dict]) -> dict[str, float]:
-    """The test run's summaries: safety rate and means over its episodes."""
+    """The test run's summaries (`names.TEST_SUMMARIES`): the safety rate (share of episodes
+    without a collision) and means over its episodes."""
     n = len(records)
-    return {
-        "test/safety_rate": sum(r["collisions"] == 0 for r in records) / n,
-        "test/mean_avg_speed_mph": sum(r["avg_speed_mph"] for r in records) / n,
-        "test/mean_lane_changes": sum(r["lane_changes"] for r in records) / n,
-        "test/mean_collisions": sum(r["collisions"] for r in records) / n,
-        "test/mean_return": sum(r["return"] for r in records) / n,
-    }
+    out = {}
+    for summary, (metric, reduce) in TEST_SUMMARIES.items():
+        values = [r[metric] for r in records]
+        out[summary] = (
+            sum(v == 0 for v in values) / n if reduce == "share_zero" else sum(values) / n
+        )
+    return out

@@ -67,9 +67,10 @@ def _sharing(net: nn.Module, params: dict[str, torch.Tensor]) -> nn.Module:
 
 
 def _share(net: nn.Module, params: dict[str, torch.Tensor]) -> None:
+    """Make each of net's parameters a (non-persistent) buffer that is `params`' tensor."""
     for name, tensor in params.items():
         owner, _, leaf = name.rpartition(".")
         module = net.get_submodule(owner)
-        module._parameters.pop(leaf, None)
-        module._buffers.pop(leaf, None)
+        if hasattr(module, leaf):
+            delattr(module, leaf)  # nn.Module drops it from its parameters or buffers
         module.register_buffer(leaf, tensor, persistent=False)

@@ -1,4 +1,4 @@
-"""PAPER.md's Q-network and its TorchRL actor."""
+"""The paper's Q-network (docs/paper.md) and its TorchRL actor."""
 
 from __future__ import annotations
 

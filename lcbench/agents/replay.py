@@ -1,8 +1,9 @@
 """Replay memories on TorchRL buffers: the code's two memories (8 + 8) or one uniform buffer.
 
-Checkpointing goes through `state_dict`/`load_state_dict` written here rather than TorchRL's
-buffer dumps: only the filled part of each storage is saved, as plain tensors that
-`torch.load(weights_only=True)` accepts, and the round trip is tested in tests/test_agent_replay.
+Checkpointing goes through `state_dict`/`load_state_dict` written here rather than the buffers'
+own, which save the whole preallocated storage (20,000 rows from the first transition on): only
+the filled part of each storage is saved, as plain tensors that `torch.load(weights_only=True)`
+accepts, with the writer's public state; the round trip is tested.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
+
+from lcbench.compat import storage_tensordict
 
 TRANSITION_KEYS = (
     "grid",
@@ -58,7 +61,7 @@ class Memory:
 
     def ready(self) -> bool:
         """True once every memory holds at least its share of a batch."""
-        return all(len(b) >= b._batch_size for b in self.buffers.values())
+        return all(len(b) >= b.batch_size for b in self.buffers.values())
 
     def sample(self) -> TensorDictBase:
         """A batch, half from each memory: the buffers' own samplers draw the indices.
@@ -77,8 +80,8 @@ class Memory:
             return self._batch
         start = 0
         for buf in self.buffers.values():
-            index, _ = buf._sampler.sample(buf._storage, buf._batch_size)
-            stored = buf._storage._storage
+            index, _ = buf.sampler.sample(buf.storage, buf.batch_size)
+            stored = storage_tensordict(buf)
             stop = start + len(index)
             for key, column in self._columns:
                 torch.index_select(stored.get(key), 0, index, out=column[start:stop])
@@ -94,8 +97,8 @@ class Memory:
             n = len(buf)
             data = buf.storage[:n].select(*TRANSITION_KEYS) if n else None
             flat = {} if data is None else {k: v.clone() for k, v in data.flatten_keys(".").items()}
-            writer = buf._writer
-            out[name] = {"data": flat, "cursor": writer._cursor, "write_count": writer._write_count}
+            writer = buf.writer.state_dict()
+            out[name] = {"data": flat, "cursor": writer["_cursor"], "write_count": buf.write_count}
         return out
 
     def load_state_dict(self, state: dict) -> None:
@@ -105,5 +108,4 @@ class Memory:
                 data = TensorDict(s["data"]).unflatten_keys(".")
                 data.batch_size = data["action"].shape[:1]
                 buf.extend(data)
-            buf._writer._cursor = s["cursor"]
-            buf._writer._write_count = s["write_count"]
+            buf.writer.load_state_dict({"_cursor": s["cursor"], "_write_count": s["write_count"]})

@@ -1,146 +1,119 @@
-"""The environment's configuration: defaults and the checks that run before any simulation."""
+"""The environment's configuration: every key, its default and the values it takes, in one place.
+
+`EnvConfig` is what `LaneChangeEnv` reads (`env.params`); `LaneChangeEnv.default_config()`, the
+Hydra schema of a run and docs/contracts.md all come from it. `check_env_config` is the one check
+of these values, run before anything is simulated; each refusal is a one-line `ConfigError`
+naming the key.
+"""
 
 from __future__ import annotations
 
-import copy
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
 
-from lcbench.env.reward import reward_params
-
-
-class ConfigError(ValueError):
-    """A bad environment config; the message is one line naming the key."""
-
+from lcbench.checks import check_fields, choice, fail, number, pair
+from lcbench.env.reward import REWARD_VARIANTS, reward_params
+from lcbench.errors import ConfigError
 
 TRAFFIC_CORES = ("fast", "highway_env")
-
-DEFAULTS: dict = {
-    "lanes_count": 3,
-    "lane_width": 4.0,
-    "lap_length_m": 6946.0,
-    "simulation_frequency": 15,
-    "decision_min_interval_s": 1.0,
-    "settle_offset_m": 0.3,
-    "max_decision_period_s": 10.0,
-    "traffic_density": 10.0,
-    "traffic_window_m": [-150.0, 350.0],
-    "traffic_speed_range": [13.0, 21.0],
-    "traffic_core": "fast",
-    "ego_initial_speed": 5.0,
-    "ego_target_speed_mph": 49.5,
-    "speed_limit_mph": 50.0,
-    "ego_acceleration": 5.0,
-    "ego_follow_distance_m": 20.0,
-    "reward": "paper",
-    "reward_overrides": {},
-    "rules": {"enabled": False, "horizon_steps": 100, "step_s": 0.02, "threshold_m": 8.0},
-    "collision_terminates": False,
-    "chain_window_s": 5.0,
-    "chain_zone_m": [-100.0, 20.0],
-}
-
-RULE_KEYS = ("enabled", "horizon_steps", "step_s", "threshold_m")
+MIN_SPAWN_GAP_M = 12.0
+"""No two traffic cars are placed closer than this in one lane (bounds the density)."""
 
 
-def _fail(key: str, problem: str) -> None:
-    raise ConfigError(f"env config '{key}': {problem}")
+@dataclass
+class RulesConfig:
+    """The rule filter (docs/paper.md): predict 2 s ahead, cancel a change closer than 8 m."""
+
+    enabled: bool = False
+    horizon_steps: int = number(100, 1, 10_000, doc="points of the prediction")
+    step_s: float = number(0.02, 0.0, 1.0, open_low=True, doc="s between points")
+    threshold_m: float = number(8.0, 0.0, 100.0, doc="closest allowed distance, m")
 
 
-def _pair(config: dict, key: str) -> tuple[float, float]:
-    value = config[key]
-    try:
-        low, high = (float(v) for v in value)
-    except (TypeError, ValueError):
-        _fail(key, f"expected two numbers [low, high], got {value!r}")
-    if not low < high:
-        _fail(key, f"expected low < high, got {value!r}")
-    return low, high
+@dataclass
+class EnvConfig:
+    """The environment's keys, named exactly as in docs/contracts.md."""
+
+    lanes_count: int = number(3, 3, 3, doc="the paper's road")
+    lane_width: float = number(4.0, 2.0, 6.0, doc="m")
+    lap_length_m: float = number(6946.0, 0.0, 100_000.0, open_low=True, doc="one episode, m")
+    simulation_frequency: int = number(15, 1, 100, doc="Hz")
+    decision_min_interval_s: float = number(1.0, 0.0, 60.0, open_low=True, doc="s")
+    settle_offset_m: float = number(0.3, 0.0, 2.0, open_low=True, doc="settled within, m")
+    max_decision_period_s: float = number(10.0, 0.0, 600.0, open_low=True, doc="s")
+    traffic_density: float = number(10.0, 0.0, 80.0, doc="vehicles per km per lane")
+    traffic_window_m: list[float] = pair([-150.0, 350.0], -2000.0, 2000.0, doc="around the ego")
+    traffic_speed_range: list[float] = pair([13.0, 21.0], 0.0, 60.0, doc="desired, m/s")
+    traffic_core: str = choice("fast", TRAFFIC_CORES)
+    ego_initial_speed: float = number(5.0, 0.0, 60.0, doc="m/s")
+    ego_target_speed_mph: float = number(49.5, 0.0, 200.0, open_low=True)
+    speed_limit_mph: float = number(50.0, 0.0, 200.0, open_low=True)
+    ego_acceleration: float = number(5.0, 0.0, 10.0, open_low=True, doc="m/s^2")
+    ego_follow_distance_m: float = number(20.0, 0.0, 200.0, doc="bumper to bumper, m")
+    reward: str = choice("paper", tuple(REWARD_VARIANTS))
+    reward_overrides: dict[str, Any] = field(default_factory=dict)
+    rules: RulesConfig = field(default_factory=RulesConfig)
+    collision_terminates: bool = False
+    chain_window_s: float = number(5.0, 0.0, 600.0, doc="s after an ego lane change")
+    chain_zone_m: list[float] = pair([-100.0, 20.0], -2000.0, 2000.0, doc="x - ego x, m")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> EnvConfig:
+        """The defaults updated by `values` (`rules` may be partial); unknown keys refused."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown key; allowed: {', '.join(sorted(known))}")
+        values = dict(values)
+        rules = values.pop("rules", None)
+        if rules is not None and not isinstance(rules, (dict, RulesConfig)):
+            fail("rules", rules, "expected a mapping of the rule filter's keys")
+        if isinstance(rules, dict):
+            allowed = {f.name for f in dataclasses.fields(RulesConfig)}
+            bad = sorted(set(rules) - allowed)
+            if bad:
+                raise ConfigError(f"rules.{bad[0]}: unknown key; allowed: {', '.join(allowed)}")
+            rules = RulesConfig(**rules)
+        return cls(**values, rules=rules or RulesConfig())
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
 
-def _positive(config: dict, key: str, allow_zero: bool = False) -> None:
-    value = config[key]
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        _fail(key, f"expected a number, got {value!r}")
-    if value < 0 or (value == 0 and not allow_zero):
-        _fail(key, f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+def vehicles_count(cfg: EnvConfig) -> int:
+    """Traffic cars kept in the window: density x lanes x window length."""
+    low, high = cfg.traffic_window_m
+    return int(round(cfg.traffic_density * cfg.lanes_count * (high - low) / 1000))
 
 
-def validate(config: dict) -> dict:
-    """Check every key this environment reads; raise ConfigError with one clear line."""
-    unknown = sorted(set(config) - set(DEFAULTS) - _HIGHWAY_ENV_KEYS)
-    if unknown:
-        _fail(unknown[0], f"unknown key; allowed: {', '.join(sorted(DEFAULTS))}")
-    if config["lanes_count"] != 3:
-        _fail(
-            "lanes_count",
-            f"only 3 lanes are supported (the paper's road), got {config['lanes_count']!r}",
-        )
-    for key in (
-        "lane_width",
-        "lap_length_m",
-        "simulation_frequency",
-        "decision_min_interval_s",
-        "settle_offset_m",
-        "max_decision_period_s",
-        "ego_target_speed_mph",
-        "speed_limit_mph",
-        "ego_acceleration",
-    ):
-        _positive(config, key)
-    for key in ("traffic_density", "ego_initial_speed", "ego_follow_distance_m", "chain_window_s"):
-        _positive(config, key, allow_zero=True)
-    if config["ego_target_speed_mph"] > config["speed_limit_mph"]:
-        _fail("ego_target_speed_mph", "must not exceed speed_limit_mph")
-    if config["ego_acceleration"] > 10.0:
-        _fail("ego_acceleration", "must be at most 10 m/s^2 (the simulator's comfort limit)")
-    low, high = _pair(config, "traffic_window_m")
+def check_env_config(cfg: EnvConfig, prefix: str = "") -> EnvConfig:
+    """Refuse, in one line naming the key, any value the environment cannot run with."""
+    check_fields(cfg, prefix)
+    low, high = cfg.traffic_window_m
     if not low < 0 < high:
-        _fail("traffic_window_m", f"must hold the ego (low < 0 < high), got {[low, high]}")
-    speed_low, _ = _pair(config, "traffic_speed_range")
-    if speed_low <= 0:
-        _fail("traffic_speed_range", "speeds must be > 0 m/s")
-    _pair(config, "chain_zone_m")
-    if config["traffic_core"] not in TRAFFIC_CORES:
-        _fail(
-            "traffic_core",
-            f"unknown core {config['traffic_core']!r}; allowed: {', '.join(TRAFFIC_CORES)}",
+        fail(
+            f"{prefix}traffic_window_m", cfg.traffic_window_m, "must hold the ego (low < 0 < high)"
+        )
+    if cfg.traffic_speed_range[0] <= 0:
+        fail(f"{prefix}traffic_speed_range", cfg.traffic_speed_range, "speeds must be > 0 m/s")
+    room = cfg.lanes_count * int((high - low) // MIN_SPAWN_GAP_M)
+    if vehicles_count(cfg) > room:
+        fail(
+            f"{prefix}traffic_density",
+            cfg.traffic_density,
+            f"{vehicles_count(cfg)} vehicles do not fit in the window ({room} at most)",
+        )
+    if cfg.ego_target_speed_mph > cfg.speed_limit_mph:
+        fail(f"{prefix}ego_target_speed_mph", cfg.ego_target_speed_mph, "exceeds speed_limit_mph")
+    if cfg.max_decision_period_s < cfg.decision_min_interval_s:
+        fail(
+            f"{prefix}max_decision_period_s",
+            cfg.max_decision_period_s,
+            "must be >= decision_min_interval_s",
         )
     try:
-        reward_params(config["reward"], config["reward_overrides"])
+        reward_params(cfg.reward, cfg.reward_overrides)
     except ValueError as error:
-        raise ConfigError(f"env config {error}") from None
-    rules = config["rules"]
-    if not isinstance(rules, dict):
-        _fail("rules", f"expected a mapping with keys {', '.join(RULE_KEYS)}, got {rules!r}")
-    unknown_rules = sorted(set(rules) - set(RULE_KEYS))
-    if unknown_rules:
-        _fail(f"rules.{unknown_rules[0]}", f"unknown key; allowed: {', '.join(RULE_KEYS)}")
-    return config
-
-
-_HIGHWAY_ENV_KEYS = {
-    "observation",
-    "action",
-    "policy_frequency",
-    "other_vehicles_type",
-    "screen_width",
-    "screen_height",
-    "centering_position",
-    "scaling",
-    "show_trajectories",
-    "render_agent",
-    "offscreen_rendering",
-    "manual_control",
-    "real_time_rendering",
-    "neighbour_vehicles_connected_lanes",
-}
-
-
-def merged(base: dict, update: dict | None) -> dict:
-    """base updated with update, nested dicts (rules) merged rather than replaced."""
-    result = copy.deepcopy(base)
-    for key, value in (update or {}).items():
-        if isinstance(value, dict) and isinstance(result.get(key), dict) and key == "rules":
-            result[key] = {**result[key], **value}
-        else:
-            result[key] = copy.deepcopy(value)
-    return result
+        raise ConfigError(f"{prefix}{error}") from None
+    return cfg

@@ -37,17 +37,13 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from lcbench.compat import clip_ufunc as _clip
+from lcbench.env import idm
 from lcbench.env.traffic import StepEvents, TrafficCore, TrafficParams, TrafficSnapshot, lane_of
 
 _FIELDS = ("x", "y", "h", "v", "tv", "delta", "timer", "ix", "iy", "length", "width", "diag")
 _INT_FIELDS = ("lane", "tlane", "uid")
 _PAD = np.array([-2, -2])
-
-
-try:  # np.clip's ufunc, without the wrapper's overhead
-    from numpy._core.umath import clip as _clip
-except ImportError:  # numpy < 2
-    from numpy.core.umath import clip as _clip
 
 
 def _not_zero(a: np.ndarray, eps: float = 1e-2) -> np.ndarray:
@@ -61,20 +57,15 @@ class FastTraffic(TrafficCore):
     def __init__(self, road: Road, params: TrafficParams, rng: np.random.Generator):
         super().__init__(road, params, rng)
         self._read_road(road)
-        idm = IDMVehicle
-        self.acc_max = float(idm.ACC_MAX)
-        self.comfort_acc = float(idm.COMFORT_ACC_MAX)
-        self.d0 = float(idm.DISTANCE_WANTED)
-        self.tau = float(idm.TIME_WANTED)
-        self.sqrt_ab2 = 2 * np.sqrt(-idm.COMFORT_ACC_MAX * idm.COMFORT_ACC_MIN)
-        self.politeness = float(idm.POLITENESS)
-        self.min_gain = float(idm.LANE_CHANGE_MIN_ACC_GAIN)
-        self.max_braking = float(idm.LANE_CHANGE_MAX_BRAKING_IMPOSED)
-        self.change_delay = float(idm.LANE_CHANGE_DELAY)
-        self.kp_lateral = float(idm.KP_LATERAL)
-        self.kp_heading = float(idm.KP_HEADING)
-        self.tau_pursuit = float(idm.TAU_PURSUIT)
-        self.max_steering = float(idm.MAX_STEERING_ANGLE)
+        vehicle = IDMVehicle  # MOBIL's and the lateral controller's constants
+        self.acc_max = float(vehicle.ACC_MAX)
+        self.politeness = float(vehicle.POLITENESS)
+        self.min_gain = float(vehicle.LANE_CHANGE_MIN_ACC_GAIN)
+        self.max_braking = float(vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED)
+        self.change_delay = float(vehicle.LANE_CHANGE_DELAY)
+        self.kp_lateral = float(vehicle.KP_LATERAL)
+        self.kp_heading = float(vehicle.KP_HEADING)
+        self.max_steering = float(vehicle.MAX_STEERING_ANGLE)
         self._missing = 0
         self._next_uid = 1
         self._render: dict[int, IDMVehicle] = {}
@@ -299,14 +290,10 @@ class FastTraffic(TrafficCore):
         when every vehicle has the same (then the free-road term comes precomputed per row).
         """
         ve = k["v"][e]
-        if delta is None:
-            free = k["free"][e]
-        else:
-            free = self.comfort_acc * (1 - np.power(k["ratio"][e], delta))
-        gap = np.maximum(k["x"][f] - k["x"][e], 1e-2)  # fronts are never behind: not_zero
+        free = k["free"][e] if delta is None else idm.free_road(k["ratio"][e], delta)
+        gap = np.maximum(k["x"][f] - k["x"][e], idm.MIN_GAP)  # fronts are never behind
         dv = (k["vx"][e] - k["vx"][f]) * k["c"][e] + (k["vy"][e] - k["vy"][f]) * k["s"][e]
-        ratio = (self.d0 + ve * self.tau + ve * dv / self.sqrt_ab2) / gap
-        acc = free - np.where(f < 0, 0.0, self.comfort_acc * (ratio * ratio))
+        acc = free - np.where(f < 0, 0.0, idm.interaction(ve, dv, gap))
         if none_behind:
             acc[e < 0] = 0.0
         return acc
@@ -323,11 +310,11 @@ class FastTraffic(TrafficCore):
         c, s = np.cos(h), np.sin(h)
         tv = _clip(self.tv, 0.0, self.speed_limit[lane])
         # abs(not_zero(tv)) is max(tv, 0.01) for tv >= 0.
-        ratio = np.maximum(v, 0.0) / np.maximum(tv, 1e-2)
+        ratio = np.maximum(v, 0.0) / np.maximum(tv, idm.MIN_GAP)
         k = {"x": x, "v": v, "c": c, "s": s, "vx": v * c, "vy": v * s, "ratio": ratio}
         uniform = self._uniform_delta()
         if uniform is not None:
-            k["free"] = self.comfort_acc * (1 - np.power(ratio, uniform))
+            k["free"] = idm.free_road(ratio, uniform)
         traffic = self._traffic_index(n)
         t_lane, t_tlane = lane[1:], tlane[1:]
         moving = t_lane != t_tlane
@@ -459,7 +446,7 @@ class FastTraffic(TrafficCore):
         dv = (k["vx"][changing, None] - k["vx"][None, :]) * k["c"][changing, None] + (
             k["vy"][changing, None] - k["vy"][None, :]
         ) * k["s"][changing, None]
-        d_star = self.d0 + ve * self.tau + ve * dv / self.sqrt_ab2
+        d_star = idm.DISTANCE_WANTED + ve * idm.TIME_WANTED + ve * dv / idm.SQRT_AB2
         close = (0 < d) & (d < d_star) & (cols[None, :] != changing[:, None])
         close &= self.lane[None, :] != mine[:, None]
         effective = np.where(cols[None, :] < changing[:, None], post[None, :], pre[None, :])

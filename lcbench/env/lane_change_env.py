@@ -2,14 +2,17 @@
 
 The agent only decides lanes; a rule-based speed controller drives the ego along, and each
 decision is asked for once the ego is settled in a lane, at least a second after the last one.
-Traffic lives behind `TrafficCore`, the state is the paper's grid (`observation`), the reward
-comes from `reward`, and the rule filter from `lcbench.safety`.
+Laid out as highway-env's environments are: `default_config`, `_reset` builds the scene, and
+`step` wires small parts (`_act`, `_simulate`, `_rewards`, `_is_terminated`, `_is_truncated`,
+`_info`). Traffic lives behind `TrafficCore`, the state is the paper's grid (`observation`), the
+reward comes from `reward`, and the rule filter from `lcbench.safety`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
@@ -19,15 +22,44 @@ from highway_env.road.lane import LineType, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 
 from lcbench.env import observation as obs_grid
-from lcbench.env.config import DEFAULTS, ConfigError, merged, validate
+from lcbench.env.config import EnvConfig, check_env_config, vehicles_count
 from lcbench.env.ego import MPH, EgoVehicle
 from lcbench.env.reward import DecisionOutcome, reward_params, reward_terms
 from lcbench.env.traffic import HighwayEnvTraffic, TrafficCore, TrafficParams
+from lcbench.errors import ConfigError
 from lcbench.safety import RuleFilter
 
 KEEP, RIGHT, LEFT = 0, 1, 2
 EGO_START_X = 200.0
 ROAD_MARGIN_M = 200.0
+EPISODE_TOTALS = ("lane_changes", "collisions", "chain_collisions", "rule_vetoes", "decisions")
+# highway-env's own keys this environment keeps in its config (rendering, mostly)
+HIGHWAY_ENV_KEYS = frozenset(
+    {
+        "observation",
+        "action",
+        "policy_frequency",
+        "other_vehicles_type",
+        "screen_width",
+        "screen_height",
+        "centering_position",
+        "scaling",
+        "show_trajectories",
+        "render_agent",
+        "offscreen_rendering",
+        "manual_control",
+        "real_time_rendering",
+        "neighbour_vehicles_connected_lanes",
+    }
+)
+
+
+def traffic_core_class(name: str) -> type[TrafficCore]:
+    if name == "highway_env":
+        return HighwayEnvTraffic
+    from lcbench.env.fast_traffic import FastTraffic
+
+    return FastTraffic
 
 
 def chain_collisions(
@@ -44,12 +76,48 @@ def chain_collisions(
     return sum(zone[0] <= x - ego_x <= zone[1] for x in collision_x)
 
 
-def traffic_core_class(name: str) -> type[TrafficCore]:
-    if name == "highway_env":
-        return HighwayEnvTraffic
-    from lcbench.env.fast_traffic import FastTraffic
+@dataclass(frozen=True)
+class LaneRequest:
+    """What a decision asked for and what became of it, before the period is simulated."""
 
-    return FastTraffic
+    requested: bool
+    target: int  # the lane the ego heads for (its own when nothing is executed)
+    illegal: bool  # off the road: the ego stays
+    invalid: bool  # no car ahead in the ego's lane: executed, and charged r_ch2
+    vetoed: bool  # cancelled by the rule filter
+
+    @property
+    def executed(self) -> bool:
+        return self.requested and not self.illegal and not self.vetoed
+
+
+class PaperGrid:
+    """highway-env's observation-type role for the paper's grid: `space()` and `observe()`.
+
+    `observe` also keeps the encoding on the env (`env.observation`), which the invalid-change
+    rule reads, and hands out copies, so wrappers that convert arrays in place cannot alter it.
+    """
+
+    def __init__(self, env: LaneChangeEnv) -> None:
+        self.env = env
+
+    def space(self) -> spaces.Dict:
+        return obs_grid.observation_space(self.env.params.lanes_count)
+
+    def observe(self) -> dict[str, np.ndarray]:
+        env = self.env
+        snap = env.traffic.snapshot()
+        ego = env.vehicle
+        env.observation = obs_grid.encode(
+            float(ego.position[0]),
+            ego.band(),
+            float(ego.speed) / MPH,
+            snap.x,
+            snap.lane,
+            snap.speed / MPH,
+            env.params.lanes_count,
+        )
+        return {key: value.copy() for key, value in env.observation.items()}
 
 
 class LaneChangeEnv(AbstractEnv):
@@ -64,182 +132,161 @@ class LaneChangeEnv(AbstractEnv):
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
+        for key in ("observation", "action"):  # the paper's spaces are fixed, not configured
+            config.pop(key)
         config.update(
-            {
-                "observation": {"type": "lcbench.PaperGrid"},
-                "action": {"type": "lcbench.LaneDecision"},
-                "screen_width": 900,
-                "screen_height": 180,
-                "centering_position": [0.35, 0.5],
-                "scaling": 5.0,
-            }
+            {"screen_width": 900, "screen_height": 180, "centering_position": [0.35, 0.5]}
         )
-        config.update(merged(DEFAULTS, {}))
+        config["scaling"] = 5.0
+        config.update(EnvConfig().as_dict())
         return config
 
     def configure(self, config: dict | None) -> None:
-        self.config = validate(merged(self.config, config))
+        """Merge `config` (a partial `rules` mapping is merged too), then check it."""
+        config = dict(config or {})
+        rules = config.pop("rules", None)
+        self.config.update(config)
+        if rules is not None:
+            self.config["rules"] = {**self.config["rules"], **dict(rules)}
+        env_keys = {k: v for k, v in self.config.items() if k not in HIGHWAY_ENV_KEYS}
+        try:
+            self.params = check_env_config(EnvConfig.from_dict(env_keys))
+        except ConfigError as error:
+            raise ConfigError(f"env config {error}") from None
         super().configure(None)
 
-    # Spaces are fixed by the paper; highway-env's observation/action factories are not used.
     def define_spaces(self) -> None:
-        self.observation_type = None
-        self.action_type = None
-        self.observation_space = obs_grid.observation_space(self.config["lanes_count"])
+        self.observation_type = PaperGrid(self)
+        self.action_type = None  # the ego is steered by `_act`, not by a highway-env action type
+        self.observation_space = self.observation_type.space()
         self.action_space = spaces.Discrete(3)
 
-    # ------------------------------------------------------------------ scene
+    # ------------------------------------------------------------------ the scene
     def _reset(self) -> None:
-        c = self.config
-        self.dt = 1.0 / c["simulation_frequency"]
-        self.reward_params = reward_params(c["reward"], c["reward_overrides"])
-        rules = c["rules"]
-        self.rule_filter = (
-            RuleFilter(rules["horizon_steps"], rules["step_s"], rules["threshold_m"])
-            if rules["enabled"]
-            else None
-        )
-        speed_limit = c["speed_limit_mph"] * MPH
+        p = self.params
+        self.dt = 1.0 / p.simulation_frequency
+        self.reward_params = reward_params(p.reward, p.reward_overrides)
+        self.rule_filter = RuleFilter(p.rules.horizon_steps, p.rules.step_s, p.rules.threshold_m)
         self.road = Road(
-            network=self._road_network(speed_limit),
+            network=self._road_network(p.speed_limit_mph * MPH),
             np_random=self.np_random,
-            record_history=c["show_trajectories"],
+            record_history=self.config["show_trajectories"],
         )
-        window = tuple(c["traffic_window_m"])
-        params = TrafficParams(
-            lanes_count=c["lanes_count"],
-            lane_width=c["lane_width"],
-            vehicles_count=int(
-                round(c["traffic_density"] * c["lanes_count"] * (window[1] - window[0]) / 1000)
-            ),
-            window=window,
-            speed_range=tuple(c["traffic_speed_range"]),
+        traffic = TrafficParams(
+            lanes_count=p.lanes_count,
+            lane_width=p.lane_width,
+            vehicles_count=vehicles_count(p),
+            window=tuple(p.traffic_window_m),
+            speed_range=tuple(p.traffic_speed_range),
         )
         traffic_rng = np.random.default_rng(self.np_random.integers(2**63))
-        self.traffic = traffic_core_class(c["traffic_core"])(self.road, params, traffic_rng)
-        middle = c["lanes_count"] // 2
-        lane_index = ("0", "1", middle)
+        self.traffic = traffic_core_class(p.traffic_core)(self.road, traffic, traffic_rng)
+        lane_index = ("0", "1", p.lanes_count // 2)
         self.vehicle = EgoVehicle(
             self.road,
             self.road.network.get_lane(lane_index).position(EGO_START_X, 0.0),
-            speed=c["ego_initial_speed"],
+            speed=p.ego_initial_speed,
             target_lane_index=lane_index,
-            cruise_speed=c["ego_target_speed_mph"] * MPH,
-            acceleration=c["ego_acceleration"],
-            follow_distance=c["ego_follow_distance_m"],
-            lane_width=c["lane_width"],
-            lanes_count=c["lanes_count"],
+            cruise_speed=p.ego_target_speed_mph * MPH,
+            acceleration=p.ego_acceleration,
+            follow_distance=p.ego_follow_distance_m,
+            lane_width=p.lane_width,
+            lanes_count=p.lanes_count,
             leader=self.traffic.leader,
             dt=self.dt,
         )
         self.traffic.populate(self.vehicle)
         self.start_x = EGO_START_X
-        self.time = 0.0
         self.last_change_time = -math.inf
-        self.totals = dict.fromkeys(
-            ("lane_changes", "collisions", "chain_collisions", "rule_vetoes", "decisions"), 0
-        )
+        self.totals = dict.fromkeys(EPISODE_TOTALS, 0)
+        self.request = LaneRequest(False, lane_index[2], False, False, False)
+        self.outcome = DecisionOutcome(speed_mph=self.vehicle.speed / MPH)
+        self.reward_terms = dict.fromkeys(reward_terms(self.reward_params, self.outcome), 0.0)
+        self.period_s = 0.0
 
     def _road_network(self, speed_limit: float) -> RoadNetwork:
-        c = self.config
+        p = self.params
         network = RoadNetwork()
-        length = EGO_START_X + c["lap_length_m"] + c["traffic_window_m"][1] + ROAD_MARGIN_M
-        lanes = c["lanes_count"]
-        for lane in range(lanes):
-            y = lane * c["lane_width"]
+        length = EGO_START_X + p.lap_length_m + p.traffic_window_m[1] + ROAD_MARGIN_M
+        for lane in range(p.lanes_count):
             lines = [
                 LineType.CONTINUOUS_LINE if lane == 0 else LineType.STRIPED,
-                LineType.CONTINUOUS_LINE if lane == lanes - 1 else LineType.NONE,
+                LineType.CONTINUOUS_LINE if lane == p.lanes_count - 1 else LineType.NONE,
             ]
+            y = lane * p.lane_width
             network.add_lane(
                 "0",
                 "1",
                 StraightLane(
                     [0.0, y],
                     [length, y],
-                    width=c["lane_width"],
+                    width=p.lane_width,
                     line_types=lines,
                     speed_limit=speed_limit,
                 ),
             )
         return network
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super(AbstractEnv, self).reset(seed=seed, options=options)
-        if options and "config" in options:
-            self.configure(options["config"])
-        self.define_spaces()
-        self.steps = 0
-        self.done = False
-        self._reset()
-        self._observation = self._observe()
-        info = self._info(DecisionOutcome(speed_mph=self.vehicle.speed / MPH), False, 0.0)
-        info["reward_terms"] = dict.fromkeys(
-            reward_terms(self.reward_params, DecisionOutcome(speed_mph=0.0)), 0.0
-        )
+    # ------------------------------------------------------------------ one decision
+    def step(self, action):
+        """highway-env's step, with a decision period of variable length."""
+        self._simulate(action)
+        obs = self.observation_type.observe()
+        self.reward_terms = self._rewards(action)
+        reward = float(sum(self.reward_terms.values()))
+        terminated = self._is_terminated()
+        truncated = self._is_truncated()
+        info = self._info(obs, action)
+        self.steps += 1
         if self.render_mode == "human":
             self.render()
-        return self._public_observation(), info
+        return obs, reward, terminated, truncated, info
 
-    def _public_observation(self) -> dict[str, np.ndarray]:
-        """A copy, so wrappers that convert arrays in place cannot alter the env's own state."""
-        return {key: value.copy() for key, value in self._observation.items()}
-
-    # ------------------------------------------------------------------ decisions
-    def step(self, action):
+    def _act(self, action) -> LaneRequest:
+        """Read the decision: legal? invalid? allowed by the rule filter? Then command the ego."""
         if not self.action_space.contains(action):
             action = int(np.asarray(action).reshape(-1)[0])
             if not self.action_space.contains(action):
                 raise ValueError(f"action must be 0 (keep), 1 (right) or 2 (left), got {action}")
-        action = int(action)
-        ego = self.vehicle
-        lane = ego.band()
-        requested = action != KEEP
-        target = lane + (1 if action == RIGHT else -1) if requested else lane
-        illegal = requested and not 0 <= target < self.config["lanes_count"]
-        invalid = (
-            requested
-            and not illegal
-            and obs_grid.lane_ahead_is_empty(self._observation["grid"], lane)
-        )
-        vetoed = requested and not illegal and not self.change_is_safe(target)
-        executed = requested and not illegal and not vetoed
-        if executed:
-            ego.target_lane_index = ("0", "1", target)
+        lane = self.vehicle.band()
+        requested = int(action) != KEEP
+        target = lane + (1 if int(action) == RIGHT else -1) if requested else lane
+        illegal = requested and not 0 <= target < self.params.lanes_count
+        legal = requested and not illegal
+        invalid = legal and obs_grid.lane_ahead_is_empty(self.observation["grid"], lane)
+        vetoed = legal and not self.change_is_safe(target)
+        request = LaneRequest(requested, target, illegal, invalid, vetoed)
+        if request.executed:
+            self.vehicle.target_lane_index = ("0", "1", target)
             self.last_change_time = self.time
+        return request
 
-        collisions, chain, period_s, period_m = self._simulate_period(target if executed else lane)
-        outcome = DecisionOutcome(
-            speed_mph=period_m / max(period_s, 1e-9) / MPH,
+    def _simulate(self, action=None) -> None:
+        """Act, then drive the decision period; keeps what happened as `self.outcome`."""
+        self.request = request = self._act(action)
+        lane = request.target if request.executed else self.vehicle.band()
+        collisions, chain, self.period_s, period_m = self._drive_period(lane)
+        self.outcome = DecisionOutcome(
+            speed_mph=period_m / max(self.period_s, 1e-9) / MPH,
             collisions=collisions,
             chain_collisions=chain,
-            illegal=illegal,
-            invalid=invalid,
-            requested=requested,
-            executed=executed,
-            vetoed=vetoed,
+            illegal=request.illegal,
+            invalid=request.invalid,
+            requested=request.requested,
+            executed=request.executed,
+            vetoed=request.vetoed,
         )
-        self.totals["decisions"] += 1
-        self.totals["lane_changes"] += int(executed)
-        self.totals["collisions"] += collisions
-        self.totals["chain_collisions"] += chain
-        self.totals["rule_vetoes"] += int(vetoed)
-        terms = reward_terms(self.reward_params, outcome)
-        reward = float(sum(terms.values()))
-        self._observation = self._observe()
-        terminated = bool(self.config["collision_terminates"] and collisions > 0)
-        truncated = self.distance >= self.config["lap_length_m"]
-        self.steps += 1
-        info = self._info(outcome, executed, period_s)
-        info["reward_terms"] = terms
-        if self.render_mode == "human":
-            self.render()
-        return self._public_observation(), reward, terminated, truncated, info
+        for key, value in (
+            ("decisions", 1),
+            ("lane_changes", int(request.executed)),
+            ("collisions", collisions),
+            ("chain_collisions", chain),
+            ("rule_vetoes", int(request.vetoed)),
+        ):
+            self.totals[key] += value
 
-    def change_is_safe(self, target_lane: int) -> bool:
-        """The rule filter's verdict on a change into target_lane (always safe when it is off)."""
-        if self.rule_filter is None:
-            return True
+    def rule_filter_allows(self, target_lane: int) -> bool:
+        """The rule filter's verdict on a change into target_lane, whether or not it is on."""
         snap = self.traffic.snapshot()
         in_lane = snap.lane == target_lane
         ego = self.vehicle
@@ -247,20 +294,25 @@ class LaneChangeEnv(AbstractEnv):
             float(ego.position[0]),
             float(ego.position[1]),
             float(ego.speed),
-            target_lane * self.config["lane_width"],
+            target_lane * self.params.lane_width,
             snap.x[in_lane],
             snap.y[in_lane],
             snap.speed[in_lane],
         )
 
-    def _simulate_period(self, target_lane: int) -> tuple[int, int, float, float]:
-        """Simulate until the ego is settled in target_lane and the period is long enough."""
-        c = self.config
+    def change_is_safe(self, target_lane: int) -> bool:
+        """May the ego change into target_lane? Always, unless the rule filter is on."""
+        return not self.params.rules.enabled or self.rule_filter_allows(target_lane)
+
+    def _drive_period(self, target_lane: int) -> tuple[int, int, float, float]:
+        """Simulate until the ego is settled in target_lane and the period is long enough;
+        (ego collisions, chain collisions, seconds, metres travelled)."""
+        p = self.params
         ego = self.vehicle
-        min_steps = max(1, round(c["decision_min_interval_s"] / self.dt))
-        max_steps = max(min_steps, round(c["max_decision_period_s"] / self.dt))
-        target_y = target_lane * c["lane_width"]
-        chain_lo, chain_hi = c["chain_zone_m"]
+        min_steps = max(1, round(p.decision_min_interval_s / self.dt))
+        max_steps = max(min_steps, round(p.max_decision_period_s / self.dt))
+        target_y = target_lane * p.lane_width
+        zone = tuple(p.chain_zone_m)
         start_x = float(ego.position[0])
         collisions = chain = steps = 0
         while True:
@@ -273,44 +325,41 @@ class LaneChangeEnv(AbstractEnv):
                     events.traffic_collision_x,
                     float(ego.position[0]),
                     self.time - self.last_change_time,
-                    (chain_lo, chain_hi),
-                    c["chain_window_s"],
+                    zone,
+                    p.chain_window_s,
                 )
             if self.frame_callback is not None:
                 self.frame_callback()
-            if collisions and c["collision_terminates"]:
+            if collisions and p.collision_terminates:
                 break
-            if self.distance >= c["lap_length_m"]:
+            if self.distance >= p.lap_length_m:
                 break
-            settled = abs(ego.position[1] - target_y) < c["settle_offset_m"]
+            settled = abs(ego.position[1] - target_y) < p.settle_offset_m
             if (steps >= min_steps and settled) or steps >= max_steps:
                 break
         return collisions, chain, steps * self.dt, float(ego.position[0]) - start_x
+
+    def _rewards(self, action) -> dict[str, float]:
+        """The reward of the period just driven, split into named terms that sum to it."""
+        return reward_terms(self.reward_params, self.outcome)
+
+    def _is_terminated(self) -> bool:
+        return bool(self.params.collision_terminates and self.outcome.collisions > 0)
+
+    def _is_truncated(self) -> bool:
+        return self.distance >= self.params.lap_length_m
 
     # ------------------------------------------------------------------ state and info
     @property
     def distance(self) -> float:
         return float(self.vehicle.position[0]) - self.start_x
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        snap = self.traffic.snapshot()
-        ego = self.vehicle
-        return obs_grid.encode(
-            float(ego.position[0]),
-            ego.band(),
-            float(ego.speed) / MPH,
-            snap.x,
-            snap.lane,
-            snap.speed / MPH,
-            self.config["lanes_count"],
-        )
-
-    def _info(self, outcome: DecisionOutcome, executed: bool, period_s: float) -> dict:
-        t = self.totals
+    def _info(self, obs, action) -> dict:
+        t, outcome = self.totals, self.outcome
         return {
             "speed_mph": float(outcome.speed_mph),
             "lane": self.vehicle.band(),
-            "lane_changed": bool(executed),
+            "lane_changed": bool(outcome.executed),
             "lane_change_requested": bool(outcome.requested),
             "illegal_lane_change": bool(outcome.illegal),
             "invalid_lane_change": bool(outcome.invalid),
@@ -319,12 +368,9 @@ class LaneChangeEnv(AbstractEnv):
             "chain_collisions": int(outcome.chain_collisions),
             "distance_m": self.distance,
             "time_s": float(self.time),
-            "period_s": float(period_s),
-            "episode_lane_changes": t["lane_changes"],
-            "episode_collisions": t["collisions"],
-            "episode_chain_collisions": t["chain_collisions"],
-            "episode_rule_vetoes": t["rule_vetoes"],
-            "episode_decisions": t["decisions"],
+            "period_s": float(self.period_s),
+            "reward_terms": self.reward_terms,
+            **{f"episode_{k}": t[k] for k in EPISODE_TOTALS},
             "episode_avg_speed_mph": self.distance / self.time / MPH if self.time > 0 else 0.0,
         }
 

@@ -8,6 +8,7 @@ collision term; the terms are returned separately so they can be logged.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 
@@ -37,18 +38,29 @@ REWARD_VARIANTS: dict[str, RewardParams] = {
 
 
 def reward_params(variant: str, overrides: dict | None = None) -> RewardParams:
-    """The named variant with any coefficient overridden; unknown names raise ValueError."""
+    """The named variant with coefficients or switches overridden; ValueError (one line naming
+    the key) for an unknown name or a value of the wrong kind (switches are booleans,
+    coefficients finite numbers)."""
     if variant not in REWARD_VARIANTS:
         raise ValueError(
             f"reward: unknown variant {variant!r}; allowed: {', '.join(REWARD_VARIANTS)}"
         )
     overrides = dict(overrides or {})
+    switches = {f.name for f in fields(RewardParams) if f.type in (bool, "bool")}
     known = {f.name for f in fields(RewardParams)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ValueError(
-            f"reward_overrides: unknown key {unknown[0]!r}; allowed: {', '.join(sorted(known))}"
-        )
+    for key in sorted(overrides):
+        value = overrides[key]
+        if key not in known:
+            raise ValueError(
+                f"reward_overrides: unknown key {key!r}; allowed: {', '.join(sorted(known))}"
+            )
+        if key in switches:
+            if not isinstance(value, bool):
+                raise ValueError(f"reward_overrides.{key}={value!r}: expected true or false")
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"reward_overrides.{key}={value!r}: expected a number")
+        elif not math.isfinite(value) or abs(value) > 1e6:
+            raise ValueError(f"reward_overrides.{key}={value!r}: must be finite, |x| <= 1e6")
     return replace(REWARD_VARIANTS[variant], **overrides)
 
 

@@ -93,6 +93,15 @@ class TrafficCore(ABC):
     def leader(self, x: float, lane: int) -> tuple[float, float] | None:
         """Centre-to-centre distance and speed of the nearest traffic vehicle ahead of x in lane."""
 
+    def follower(self, x: float, lane: int) -> tuple[float, float] | None:
+        """Centre-to-centre distance and speed of the nearest traffic vehicle behind x in lane."""
+        snap = self.snapshot()
+        behind = (snap.lane == lane) & (snap.x < x)
+        if not behind.any():
+            return None
+        i = np.argmax(np.where(behind, snap.x, -np.inf))
+        return float(x - snap.x[i]), float(snap.speed[i])
+
     def place(self, vehicles: list[tuple[float, int, float, float]]) -> None:
         """Replace the traffic by vehicles given as (x, lane, speed, desired speed), for scenes."""
         raise NotImplementedError

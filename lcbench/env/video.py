@@ -15,14 +15,15 @@ Policy = Callable[[dict], int]
 
 
 def record_episode(
-    policy: Policy,
+    make_policy: Callable[[LaneChangeEnv], Policy],
     path: str | Path,
     config: dict | None = None,
     seed: int = 0,
     max_seconds: float = 30.0,
     fps: int = 15,
 ) -> Path:
-    """Drive `policy` for up to `max_seconds` of simulated time and save the frames to `path`.
+    """Drive `make_policy(env)` for up to `max_seconds` of simulated time and save the frames
+    to `path` (the baselines read the env they drive; a learned policy ignores it).
 
     Frames are taken every simulation step at `fps` frames per simulated second, so the video
     plays in real time; the format follows the suffix (.gif or .mp4).
@@ -31,8 +32,9 @@ def record_episode(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     env = LaneChangeEnv(config=config, render_mode="rgb_array")
+    policy = make_policy(env)
     frames: list[np.ndarray] = []
-    every = max(1, round(env.config["simulation_frequency"] / fps))
+    every = max(1, round(env.params.simulation_frequency / fps))
     counter = {"steps": 0}
 
     def capture() -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import logging
-import traceback
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -17,17 +16,17 @@ import pandas as pd
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
-from lcbench.config import ConfigError
-from lcbench.report import figures, lap
+from lcbench.errors import ConfigError
+from lcbench.names import ABLATION_EXPERIMENT_TAG, METHODS, REPORT_STAGE, REWARDS, TAGS
+from lcbench.report import figures
+from lcbench.report.clip import fetch_clip
 from lcbench.report.compute import INTRO as COMPUTE_INTRO
 from lcbench.report.compute import compute_display, compute_markdown, compute_table
 from lcbench.report.data import REPO_ROOT, RunData, load_runs
 from lcbench.report.html import Section, render_page
 from lcbench.report.tables import (
     ABLATION_METRICS,
-    METHODS,
     METRICS,
-    REWARDS,
     BootstrapConfig,
     Comparison,
     ablation_display,
@@ -47,13 +46,10 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class GifConfig:
-    """The test-lap clip: which method's lap, how long, at which frame rate."""
+    """The test-lap clip: whose test run's GIF to show (the lowest seed's)."""
 
     enabled: bool = True
-    seconds: float = 30.0
     method: str = "rule_dqn"
-    seed: int = 12345
-    fps: int = 15
 
 
 @dataclass
@@ -91,8 +87,6 @@ def check_report_config(cfg: ReportConfig) -> None:
     boot, gif = cfg.bootstrap, cfg.gif
     need(0 < boot.confidence < 1, "bootstrap.confidence", boot.confidence, "must be in (0, 1)")
     need(boot.n_resamples >= 1, "bootstrap.n_resamples", boot.n_resamples, "must be >= 1")
-    need(gif.seconds > 0, "gif.seconds", gif.seconds, "must be > 0")
-    need(gif.fps > 0, "gif.fps", gif.fps, "must be > 0")
     need(gif.method in METHODS, "gif.method", gif.method, f"expected one of {METHODS}")
     need(
         cfg.train_episodes_in_figure >= 1,
@@ -176,7 +170,7 @@ def _paper_markdown(cfg: ReportConfig, table, comparison, stats) -> str:
         f"bootstrap interval over seeds, {cfg.bootstrap.n_resamples} resamples]. "
         "Per seed: average speed and lane changes are means over its test episodes, safety rate "
         "is the share of test episodes without a collision, collisions per 100 km are its test "
-        "collisions over its test distance. 'Paper' columns: PAPER.md's table (one seed).",
+        "collisions over its test distance. 'Paper' columns: the paper's table (one seed; docs/paper.md).",
         "",
         to_markdown(header, rows),
         comparison.line,
@@ -212,16 +206,10 @@ def _ablation_markdown(cfg: ReportConfig, table) -> str:
 
 
 def _gif(cfg: ReportConfig, data: RunData, path: Path) -> tuple[Path | None, str]:
-    """Render the test-lap clip; returns (path or None, a sentence for the page)."""
+    """The test-lap clip from MLflow; returns (path or None, a sentence for the page)."""
     if not cfg.gif.enabled:
         return None, "Test-lap clip disabled in the report config (gif.enabled=false)."
-    try:
-        clip = lap.render_clip(cfg, data, path)
-    except ImportError as exc:  # the environment package may not be importable yet
-        return None, f"No test-lap clip: the environment could not be imported ({exc})."
-    except Exception as exc:
-        log.warning("test-lap clip failed:\n%s", traceback.format_exc())
-        return None, f"No test-lap clip: rendering failed ({type(exc).__name__}: {exc})."
+    clip = fetch_clip(data, cfg.gif.method, cfg.paper_experiment, path)
     return clip.path, clip.description
 
 
@@ -282,7 +270,7 @@ def _html(
     s.image(files["ablation_png"], "Reward ablation, filter on vs off")
     sections.append(s)
     s = Section("A test lap")
-    cls = "warn" if "FALLBACK" in gif_note or gif_path is None else "note"
+    cls = "warn" if gif_path is None else "note"
     s.text(gif_note, cls)
     if gif_path is not None:
         s.image(gif_path, "Test lap rendered by highway-env; the view follows the ego")
@@ -310,9 +298,9 @@ def _log_report_run(cfg: ReportConfig, uri: str, out_dir: Path, files: dict[str,
     client = MlflowClient(tracking_uri=uri)
     exp_id = tracking.ensure_experiment(client, cfg.report_mlflow_experiment, uri)
     tags = {
-        "lcbench.stage": "report",
-        "lcbench.experiment": cfg.paper_experiment,
-        "lcbench.ablation_experiment": cfg.ablation_experiment,
+        TAGS["stage"]: REPORT_STAGE,
+        TAGS["experiment"]: cfg.paper_experiment,
+        ABLATION_EXPERIMENT_TAG: cfg.ablation_experiment,
     }
     run = retry(client.create_run, exp_id, tags=tags, run_name=f"report-{cfg.paper_experiment}")
     rid = run.info.run_id

@@ -10,18 +10,10 @@ from __future__ import annotations
 
 import pandas as pd
 
-from lcbench.report.data import PERF_SHARES
+from lcbench.names import PERF_PREFIX, PERF_SHARES
 from lcbench.report.tables import to_markdown
 
 STAGE_ORDER = {"train": 0, "test": 1}
-SHARE_LABELS = {
-    "update": "Update",
-    "simulation": "Simulation",
-    "collector": "TorchRL collector",
-    "checkpoint": "Checkpoints",
-    "tracking": "MLflow",
-    "other": "Other",
-}
 
 
 def compute_table(runs: pd.DataFrame) -> pd.DataFrame:
@@ -43,9 +35,9 @@ def compute_table(runs: pd.DataFrame) -> pd.DataFrame:
             "per_run_min": seconds / 60 / len(timed) if len(timed) else None,
         }
         if stage == "train" and seconds:
-            row["cpu_min"] = float(timed["perf/cpu_seconds"].sum()) / 60
-            row["decisions_per_run"] = float(timed["perf/decisions"].mean())
-            row["decisions_per_s"] = float(timed["perf/decisions"].sum()) / seconds
+            row["cpu_min"] = float(timed[f"{PERF_PREFIX}cpu_seconds"].sum()) / 60
+            row["decisions_per_run"] = float(timed[f"{PERF_PREFIX}decisions"].mean())
+            row["decisions_per_s"] = float(timed[f"{PERF_PREFIX}decisions"].sum()) / seconds
             for k in PERF_SHARES:
                 shares = timed[f"share_{k}"]
                 weight = timed["run_s"][shares.notna()].sum()
@@ -64,7 +56,7 @@ def compute_display(table: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     header = ["Experiment", "Stage", "Runs", "Run time, summed (min)", "Per run (min)"]
     header += ["CPU time, summed (min)"]
     header += ["Decisions / run", "Decisions / s"]
-    header += [f"{SHARE_LABELS[k]} (% of training)" for k in PERF_SHARES]
+    header += [f"{label} (% of training)" for label in PERF_SHARES.values()]
     rows = []
     for row in table.to_dict("records"):
         runs = str(row["runs"])

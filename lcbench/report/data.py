@@ -17,31 +17,27 @@ from mlflow.tracking import MlflowClient
 from tqdm.auto import tqdm
 
 from lcbench import tracking
+from lcbench.names import (
+    EPISODE_METRICS,
+    MEAN_LANE_CHANGES,
+    MEAN_SPEED,
+    PERF_PREFIX,
+    PERF_SHARES,
+    PERF_TOTALS,
+    SAFETY_RATE,
+    TAGS,
+)
 
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
-TAG = {
-    "method": "lcbench.method",
-    "reward": "lcbench.reward",
-    "rules": "lcbench.rules",
-    "seed": "lcbench.seed",
-    "stage": "lcbench.stage",
-    "experiment": "lcbench.experiment",
-    "train_run_id": "lcbench.train_run_id",
-    "env": "lcbench.env",
-    "config_hash": "lcbench.config_hash",
-}
-
-SUMMARY_METRICS = ("test/safety_rate", "test/mean_avg_speed_mph", "test/mean_lane_changes")
-# What a training run logs about its own cost (`perf/<name>`, one value per training segment:
-# a resumed run logs one per start). Totals add up over segments; shares are of the seconds.
-PERF_TOTALS = ("seconds", "cpu_seconds", "decisions", "updates")
-PERF_SHARES = ("update", "simulation", "collector", "checkpoint", "tracking", "other")
+SUMMARY_METRICS = (SAFETY_RATE, MEAN_SPEED, MEAN_LANE_CHANGES)
+# A training run's cost (`perf/<name>`, one value per training segment: a resumed run logs one
+# per start). Totals add up over segments; shares are of the seconds.
 PERF_COLUMNS = (
     "run_s",
-    *(f"perf/{k}" for k in PERF_TOTALS[1:]),
+    *(f"{PERF_PREFIX}{k}" for k in PERF_TOTALS[1:]),
     *(f"share_{k}" for k in PERF_SHARES),
 )
 
@@ -50,7 +46,7 @@ RUN_KEY = ("experiment", "method", "reward", "rules", "seed", "stage")
 
 
 def resolve_tracking_uri(uri: str | None = None) -> str:
-    """An explicit URI, else MLFLOW_TRACKING_URI, else the project's SQLite store (DESIGN.md)."""
+    """An explicit URI, else MLFLOW_TRACKING_URI, else the project's SQLite store (docs/contracts.md)."""
     return tracking.resolve_tracking_uri(uri)
 
 
@@ -121,7 +117,7 @@ def _seed(value: str | None) -> int | None:
 def _history(client: MlflowClient, run_id: str, stage: str) -> pd.DataFrame:
     """Per-episode metrics of one run, wide; a step logged twice keeps its latest value."""
     frames = []
-    for name in tracking.EPISODE_METRICS.get(stage, ()):
+    for name in EPISODE_METRICS.get(stage, ()):
         hist = tracking.retry(client.get_metric_history, run_id, f"{stage}/{name}")
         if not hist:
             continue
@@ -145,9 +141,10 @@ def _history(client: MlflowClient, run_id: str, stage: str) -> pd.DataFrame:
 
 def _train_cost(client: MlflowClient, run) -> dict:
     """A training run's logged cost, summed over its segments (see PERF_TOTALS)."""
-    keys = [f"perf/{k}" for k in PERF_TOTALS] + [f"perf/share_{k}" for k in PERF_SHARES]
+    keys = [f"{PERF_PREFIX}{k}" for k in PERF_TOTALS]
+    keys += [f"{PERF_PREFIX}share_{k}" for k in PERF_SHARES]
     rid = run.info.run_id
-    segments = tracking.retry(client.get_metric_history, rid, "perf/seconds")
+    segments = tracking.retry(client.get_metric_history, rid, f"{PERF_PREFIX}seconds")
     if len(segments) > 1:
         hist = {
             k: {m.step: m.value for m in tracking.retry(client.get_metric_history, rid, k)}
@@ -155,14 +152,14 @@ def _train_cost(client: MlflowClient, run) -> dict:
         }
     else:
         hist = {k: {0: run.data.metrics[k]} for k in keys if k in run.data.metrics}
-    seconds = hist.get("perf/seconds", {})
+    seconds = hist.get(f"{PERF_PREFIX}seconds", {})
     total = sum(seconds.values())
     cost = {"run_s": total if seconds else None}
     for k in PERF_TOTALS[1:]:
-        values = hist.get(f"perf/{k}")
-        cost[f"perf/{k}"] = sum(values.values()) if values else None
+        values = hist.get(f"{PERF_PREFIX}{k}")
+        cost[f"{PERF_PREFIX}{k}"] = sum(values.values()) if values else None
     for k in PERF_SHARES:
-        values = hist.get(f"perf/share_{k}")
+        values = hist.get(f"{PERF_PREFIX}share_{k}")
         weighted = sum(v * seconds.get(step, 0.0) for step, v in (values or {}).items())
         cost[f"share_{k}"] = weighted / total if values and total else None
     return cost
@@ -195,7 +192,7 @@ def load_runs(
     rows = []
     if exp_ids:
         for stage in stages:
-            flt = f"tags.`{TAG['stage']}` = '{stage}' and attributes.status = 'FINISHED'"
+            flt = f"tags.`{TAGS['stage']}` = '{stage}' and attributes.status = 'FINISHED'"
             for run in _search_all(client, exp_ids, flt):
                 tags = run.data.tags
                 row = {
@@ -204,7 +201,7 @@ def load_runs(
                     "start_time": run.info.start_time,
                     "run_name": run.info.run_name,
                 }
-                for col, tag in TAG.items():
+                for col, tag in TAGS.items():
                     row[col] = tags.get(tag)
                 row["seed"] = _seed(row["seed"])
                 row["experiment"] = row["experiment"] or "adhoc"
@@ -212,7 +209,7 @@ def load_runs(
                     row[key] = run.data.metrics.get(key)
                 row.update(_train_cost(client, run) if stage == "train" else _test_cost(run))
                 rows.append(row)
-    cols = ["run_id", "experiment_id", "start_time", "run_name", *TAG, *SUMMARY_METRICS]
+    cols = ["run_id", "experiment_id", "start_time", "run_name", *TAGS, *SUMMARY_METRICS]
     cols += PERF_COLUMNS
     runs = pd.DataFrame(rows, columns=cols)
     if not runs.empty:

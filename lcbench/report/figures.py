@@ -20,8 +20,8 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from lcbench.names import METHOD_LABELS, METHODS, REWARDS  # noqa: E402
 from lcbench.report.data import RunData  # noqa: E402
-from lcbench.report.tables import METHOD_LABELS, METHODS, REWARDS  # noqa: E402
 
 COLORS = {
     "dqn": "#d62728",

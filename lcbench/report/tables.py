@@ -12,6 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from lcbench.names import (
+    MEAN_LANE_CHANGES,
+    MEAN_SPEED,
+    METHOD_LABELS,
+    METHODS,
+    REWARDS,
+    SAFETY_RATE,
+)
 from lcbench.report.bootstrap import (
     Interval,
     bootstrap_ci,
@@ -19,23 +27,6 @@ from lcbench.report.bootstrap import (
     unpaired_difference_ci,
 )
 from lcbench.report.data import RunData
-
-METHODS = ("dqn", "rule_dqn", "rules_only", "keep_lane", "mobil")
-METHOD_LABELS = {
-    "dqn": "DQN",
-    "rule_dqn": "Rule-based DQN",
-    "rules_only": "Rules only",
-    "keep_lane": "Keep lane",
-    "mobil": "MOBIL",
-}
-REWARDS = (
-    "paper",
-    "original_code",
-    "chain_collision",
-    "no_lane_change_cost",
-    "speed_only",
-    "heavy_collision",
-)
 
 
 @dataclass(frozen=True)
@@ -53,7 +44,7 @@ METRICS = (
 )
 ABLATION_METRICS = (*METRICS, Metric("chain_collisions", "Chain collisions / episode", 2))
 
-# PAPER.md, table "Results": 10 test episodes after 100 training episodes, one seed.
+# docs/paper.md, table "Results": 10 test episodes after 100 training episodes, one seed.
 PAPER_VALUES = {
     "dqn": {"avg_speed_mph": 46.0, "lane_changes": 36.20, "safety_rate": 0.2},
     "rule_dqn": {"avg_speed_mph": 47.0, "lane_changes": 8.80, "safety_rate": 0.8},
@@ -92,14 +83,12 @@ def per_run_stats(data: RunData, runs: pd.DataFrame) -> pd.DataFrame:
 
         speed, lanes, coll = col("avg_speed_mph"), col("lane_changes"), col("collisions")
         dist, chain = col("distance_m"), col("chain_collisions")
-        row["avg_speed_mph"] = (
-            speed.mean() if speed.notna().any() else _summary(run, "test/mean_avg_speed_mph")
-        )
+        row["avg_speed_mph"] = speed.mean() if speed.notna().any() else _summary(run, MEAN_SPEED)
         row["lane_changes"] = (
-            lanes.mean() if lanes.notna().any() else _summary(run, "test/mean_lane_changes")
+            lanes.mean() if lanes.notna().any() else _summary(run, MEAN_LANE_CHANGES)
         )
         row["safety_rate"] = (
-            (coll.dropna() == 0).mean() if coll.notna().any() else _summary(run, "test/safety_rate")
+            (coll.dropna() == 0).mean() if coll.notna().any() else _summary(run, SAFETY_RATE)
         )
         total_km = dist.sum() / 1000.0 if dist.notna().any() else float("nan")
         row["collisions_per_100km"] = (
@@ -113,9 +102,9 @@ def per_run_stats(data: RunData, runs: pd.DataFrame) -> pd.DataFrame:
 
 # Summary metric the test stage logged -> the same number recomputed from its episodes.
 _SUMMARY_OF = {
-    "test/safety_rate": "safety_rate",
-    "test/mean_avg_speed_mph": "avg_speed_mph",
-    "test/mean_lane_changes": "lane_changes",
+    SAFETY_RATE: "safety_rate",
+    MEAN_SPEED: "avg_speed_mph",
+    MEAN_LANE_CHANGES: "lane_changes",
 }
 
 

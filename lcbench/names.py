@@ -1,0 +1,117 @@
+"""Every name that crosses a module boundary: methods, rewards, MLflow tags, metrics, artifacts.
+
+The stages write these names and the report reads them; nothing else spells them out.
+docs/contracts.md lists them for people.
+"""
+
+from __future__ import annotations
+
+from lcbench.env.reward import REWARD_VARIANTS
+
+# ----------------------------------------------------------------------------- methods, rewards
+METHODS = ("dqn", "rule_dqn", "rules_only", "keep_lane", "mobil")
+LEARNING_METHODS = ("dqn", "rule_dqn")
+METHOD_LABELS = {
+    "dqn": "DQN",
+    "rule_dqn": "Rule-based DQN",
+    "rules_only": "Rules only",
+    "keep_lane": "Keep lane",
+    "mobil": "MOBIL",
+}
+REWARDS = tuple(REWARD_VARIANTS)
+STAGES = ("train", "test")
+
+# ----------------------------------------------------------------------------- tags
+TAG_PREFIX = "lcbench."
+TAGS = {
+    "method": "lcbench.method",
+    "reward": "lcbench.reward",
+    "rules": "lcbench.rules",
+    "seed": "lcbench.seed",
+    "stage": "lcbench.stage",
+    "experiment": "lcbench.experiment",
+    "train_run_id": "lcbench.train_run_id",
+    "env": "lcbench.env",
+    "config_hash": "lcbench.config_hash",
+}
+GIT_COMMIT_TAG = "lcbench.git_commit"
+GIT_DIRTY_TAG = "lcbench.git_dirty"
+VERSION_TAG_PREFIX = "lcbench.version."
+REPORT_STAGE = "report"
+ABLATION_EXPERIMENT_TAG = "lcbench.ablation_experiment"
+
+# ----------------------------------------------------------------------------- metrics
+# Per-episode metrics, logged as "<stage>/<name>" with step = episode index.
+EPISODE_METRICS = {
+    "train": (
+        "avg_speed_mph",
+        "lane_changes",
+        "collisions",
+        "chain_collisions",
+        "return",
+        "epsilon",
+        "rule_vetoes",
+        "decisions",
+        "distance_m",
+        "updates",
+        "loss",
+    ),
+    "test": (
+        "avg_speed_mph",
+        "lane_changes",
+        "collisions",
+        "chain_collisions",
+        "rule_vetoes",
+        "decisions",
+        "distance_m",
+        "return",
+    ),
+}
+# The env's running episode totals (info keys) behind the per-episode metrics of both stages.
+EPISODE_INFO = {
+    "avg_speed_mph": "episode_avg_speed_mph",
+    "lane_changes": "episode_lane_changes",
+    "collisions": "episode_collisions",
+    "chain_collisions": "episode_chain_collisions",
+    "rule_vetoes": "episode_rule_vetoes",
+    "decisions": "episode_decisions",
+    "distance_m": "distance_m",
+}
+EPISODE_SENTINEL = "train/decisions"
+"""Logged for every training episode in the same call as its other metrics: which are logged."""
+
+
+def metric(stage: str, name: str) -> str:
+    return f"{stage}/{name}"
+
+
+# A test run's summaries: (the per-episode metric, how its episodes are reduced): "mean", or
+# "share_zero", the share of episodes in which it is 0 (the safety rate).
+SAFETY_RATE = "test/safety_rate"
+MEAN_SPEED = "test/mean_avg_speed_mph"
+MEAN_LANE_CHANGES = "test/mean_lane_changes"
+TEST_SUMMARIES = {
+    SAFETY_RATE: ("collisions", "share_zero"),
+    MEAN_SPEED: ("avg_speed_mph", "mean"),
+    MEAN_LANE_CHANGES: ("lane_changes", "mean"),
+    "test/mean_collisions": ("collisions", "mean"),
+    "test/mean_return": ("return", "mean"),
+}
+
+# A training run's cost, logged once per training segment as "perf/<name>".
+PERF_PREFIX = "perf/"
+PERF_TOTALS = ("seconds", "cpu_seconds", "decisions", "updates")
+PERF_SHARES = {
+    "update": "Update",
+    "simulation": "Simulation",
+    "collector": "TorchRL collector",
+    "checkpoint": "Checkpoints",
+    "tracking": "MLflow",
+    "other": "Other",
+}
+
+# ----------------------------------------------------------------------------- artifacts
+CONFIG_ARTIFACT = "config.yaml"
+CHECKPOINT_SLOTS = ("checkpoints/slot0.pt", "checkpoints/slot1.pt")
+Q_NETWORK_ARTIFACT = "model/q_network.pt"
+TEST_LAP_ARTIFACT = "video/test_lap.gif"

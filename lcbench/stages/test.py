@@ -1,0 +1,74 @@
+"""The test stage: greedy test laps of a trained run, or of a baseline, as one MLflow run."""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+from lcbench import tracking
+from lcbench.agents.envs import episode_seed
+from lcbench.agents.evaluate import run_episodes, summarize
+from lcbench.config import Config
+from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT
+from lcbench.process import configure_process
+from lcbench.stages.common import StageResult, close_on_error
+from lcbench.stages.policy import PolicyFactory, policy_factory
+
+
+def evaluate_stage(
+    cfg: Config,
+    client: MlflowClient,
+    experiment_id: str,
+    labels: dict,
+    train_run_id: str | None = None,
+    progress: bool = True,
+) -> StageResult:
+    """Greedy test episodes of a trained run, or of a non-learning method, as one run."""
+    configure_process(cfg.threads)
+    identity = tracking.identity_tags(cfg, "test")
+    if train_run_id is not None:
+        identity[TAGS["train_run_id"]] = train_run_id
+    existing = tracking.find_run(client, experiment_id, identity)
+    if existing is not None and existing.info.status == "FINISHED":
+        if cfg.tracking.skip_finished:
+            return StageResult(existing.info.run_id, "skipped")
+    elif existing is not None:  # an interrupted test run: test runs are short, start over
+        tracking.resume_run(client, existing.info.run_id).finish("KILLED")
+    # Load the policy first: a missing checkpoint fails before any run or simulation starts.
+    make_policy = policy_factory(cfg, client, train_run_id)
+
+    extra = {"train_run_id": train_run_id} if train_run_id else {}
+    tags = tracking.run_tags(cfg, labels, "test", **extra)
+    run = tracking.start_run(client, experiment_id, tracking.run_name(labels, "test"), tags)
+    try:
+        run.log_config(dataclasses.asdict(cfg))
+        records = run_episodes(cfg.env, make_policy, cfg.seed, cfg.test.episodes, progress)
+        run.log_episodes(records, "test", EPISODE_METRICS["test"])
+        summary = summarize(records)
+        run.log_summary(summary)
+        if cfg.test.video:
+            log_test_lap(cfg, run, make_policy)
+    except BaseException as exc:
+        close_on_error(run, exc)
+        raise
+    run.finish()
+    return StageResult(run.run_id, "finished", records, summary)
+
+
+def log_test_lap(cfg: Config, run: tracking.Run, make_policy: PolicyFactory) -> None:
+    """The start of the first test lap as a GIF artifact, rendered by highway-env (headless)."""
+    from lcbench.env.video import record_episode
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = record_episode(
+            make_policy,
+            Path(tmp) / Path(TEST_LAP_ARTIFACT).name,
+            config=cfg.env.as_dict(),
+            seed=episode_seed(cfg.seed, "test", 0),
+            max_seconds=cfg.test.video_seconds,
+            fps=cfg.test.video_fps,
+        )
+        run.log_artifact(path, str(Path(TEST_LAP_ARTIFACT).parent))
