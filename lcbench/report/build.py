@@ -170,7 +170,8 @@ def _paper_markdown(cfg: ReportConfig, table, comparison, stats) -> str:
         f"bootstrap interval over seeds, {cfg.bootstrap.n_resamples} resamples]. "
         "Per seed: average speed and lane changes are means over its test episodes, safety rate "
         "is the share of test episodes without a collision, collisions per 100 km are its test "
-        "collisions over its test distance. 'Paper' columns: the paper's table (one seed; docs/paper.md).",
+        "collisions over its test distance. 'Paper' columns: the report's table (one seed; "
+        "docs/paper.md).",
         "",
         to_markdown(header, rows),
         comparison.line,

@@ -46,7 +46,7 @@ RUN_KEY = ("experiment", "method", "reward", "rules", "seed", "stage")
 
 
 def resolve_tracking_uri(uri: str | None = None) -> str:
-    """An explicit URI, else MLFLOW_TRACKING_URI, else the project's SQLite store (docs/contracts.md)."""
+    """An explicit URI, else MLFLOW_TRACKING_URI, else the project's SQLite store."""
     return tracking.resolve_tracking_uri(uri)
 
 
