@@ -34,6 +34,7 @@ TAGS = {
     "env": "lcbench.env",
     "config_hash": "lcbench.config_hash",
 }
+SEMANTICS_TAG = "lcbench.semantics"  # e.g. "env=1,learner=1" (lcbench/semantics.py)
 GIT_COMMIT_TAG = "lcbench.git_commit"
 GIT_DIRTY_TAG = "lcbench.git_dirty"
 VERSION_TAG_PREFIX = "lcbench.version."

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from lcbench import tracking
+from lcbench.names import GIT_COMMIT_TAG
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -22,3 +26,19 @@ def close_on_error(run: tracking.Run, exc: BaseException) -> None:
         run.finish("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
     except Exception:
         pass
+
+
+def note_reuse(run, stage: str) -> None:
+    """One line when a finished run made at another commit is reused (its hash, so its config
+    and semantics versions, match; the code around them may differ)."""
+    made_at = run.data.tags.get(GIT_COMMIT_TAG)
+    now = tracking.current_commit()
+    if made_at and made_at != now:
+        log.info(
+            "%s run %s was made at commit %s, the checkout is at %s; same config and semantics"
+            " versions: reused",
+            stage,
+            run.info.run_id,
+            made_at[:12],
+            now[:12],
+        )

@@ -14,7 +14,7 @@ from lcbench.agents.evaluate import run_episodes, summarize
 from lcbench.config import Config
 from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT
 from lcbench.process import configure_process
-from lcbench.stages.common import StageResult, close_on_error
+from lcbench.stages.common import StageResult, close_on_error, note_reuse
 from lcbench.stages.policy import PolicyFactory, policy_factory
 
 
@@ -34,6 +34,7 @@ def evaluate_stage(
     existing = tracking.find_run(client, experiment_id, identity)
     if existing is not None and existing.info.status == "FINISHED":
         if cfg.tracking.skip_finished:
+            note_reuse(existing, "test")
             return StageResult(existing.info.run_id, "skipped")
     elif existing is not None:  # an interrupted test run: test runs are short, start over
         tracking.resume_run(client, existing.info.run_id).finish("KILLED")

@@ -13,7 +13,7 @@ from lcbench.config import Config
 from lcbench.errors import first_line
 from lcbench.names import EPISODE_METRICS, EPISODE_SENTINEL, LEARNING_METHODS, PERF_PREFIX
 from lcbench.process import configure_process
-from lcbench.stages.common import StageResult, close_on_error
+from lcbench.stages.common import StageResult, close_on_error, note_reuse
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +33,7 @@ def train_stage(
     existing = tracking.find_run(client, experiment_id, tracking.identity_tags(cfg, "train"))
     if existing is not None and existing.info.status == "FINISHED":
         if cfg.tracking.skip_finished:
+            note_reuse(existing, "train")
             return StageResult(existing.info.run_id, "skipped")
         existing = None
     checkpoint = None

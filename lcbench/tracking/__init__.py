@@ -7,12 +7,14 @@ from lcbench.tracking.identity import (
     NOT_HASHED,
     PACKAGES,
     config_hash,
+    current_commit,
     flatten,
     identity_tags,
     provenance_tags,
     run_labels,
     run_name,
     run_tags,
+    semantics_of,
 )
 from lcbench.tracking.run import (
     Run,
@@ -45,6 +47,7 @@ __all__ = [
     "artifact_root",
     "config_hash",
     "connect",
+    "current_commit",
     "download_artifact",
     "ensure_experiment",
     "find_run",
@@ -59,6 +62,7 @@ __all__ = [
     "run_labels",
     "run_name",
     "run_tags",
+    "semantics_of",
     "start_run",
     "unreachable_reason",
 ]

@@ -8,8 +8,17 @@ import json
 import subprocess
 from importlib import metadata
 
+from lcbench import semantics
 from lcbench.config import Config
-from lcbench.names import GIT_COMMIT_TAG, GIT_DIRTY_TAG, TAG_PREFIX, TAGS, VERSION_TAG_PREFIX
+from lcbench.names import (
+    GIT_COMMIT_TAG,
+    GIT_DIRTY_TAG,
+    LEARNING_METHODS,
+    SEMANTICS_TAG,
+    TAG_PREFIX,
+    TAGS,
+    VERSION_TAG_PREFIX,
+)
 from lcbench.tracking.store import PROJECT_DIR
 
 PACKAGES = (
@@ -47,14 +56,24 @@ def _drop(cfg: dict, dotted: str) -> None:
     cfg.pop(last, None)
 
 
+def semantics_of(cfg: Config) -> dict[str, int]:
+    """The semantics versions a run of this config depends on (`lcbench.semantics`)."""
+    versions = {"env": semantics.ENV}
+    if cfg.method.name in LEARNING_METHODS:
+        versions["learner"] = semantics.LEARNER
+    return versions
+
+
 def config_hash(cfg: Config, stage: str = "train") -> str:
-    """Hash of what determines a run's results; the test stage also hashes the `test` keys."""
+    """Hash of what determines a run's results: the config's computing keys and the semantics
+    versions of the code; the test stage also hashes the `test` keys."""
     values = as_dict(cfg)
     test = values["test"]
     for key in NOT_HASHED:
         _drop(values, key)
     if stage == "test":
         values["test"] = {k: v for k, v in test.items() if k not in TEST_NOT_HASHED}
+    values["semantics"] = semantics_of(cfg)
     blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -91,9 +110,13 @@ def _git(*args: str) -> str:
         return ""
 
 
+def current_commit() -> str:
+    return _git("rev-parse", "HEAD") or "unknown"
+
+
 def provenance_tags() -> dict[str, str]:
     """Git commit, dirty flag and package versions of the code that produced a run."""
-    commit = _git("rev-parse", "HEAD") or "unknown"
+    commit = current_commit()
     dirty = _git("status", "--porcelain", "--untracked-files=no")
     tags = {
         GIT_COMMIT_TAG: commit,
@@ -113,6 +136,7 @@ def run_tags(cfg: Config, labels: dict[str, str], stage: str, **extra: str) -> d
     tags.update(
         {
             **identity_tags(cfg, stage),
+            SEMANTICS_TAG: ",".join(f"{k}={v}" for k, v in semantics_of(cfg).items()),
             **provenance_tags(),
             **{f"{TAG_PREFIX}{k}": v for k, v in extra.items()},
         }

@@ -1,0 +1,151 @@
+"""Golden digests of what a run computes, stored next to the semantics versions they belong to.
+
+A change that alters a trajectory or an update without bumping `lcbench.semantics` fails here
+(so no stale run can be reused under a hash that did not change); a bump must update
+tests/golden/semantics.json in the same commit, so review sees both. To regenerate after a
+deliberate change and a bump:
+
+    .venv/bin/python tests/test_semantics.py --write
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+GOLDEN = Path(__file__).with_name("golden") / "semantics.json"
+LAPS = (
+    {"lap_length_m": 1200.0},
+    {"lap_length_m": 700.0, "rules": {"enabled": True}, "reward": "original_code"},
+    {"lap_length_m": 500.0, "traffic_core": "highway_env", "traffic_density": 20.0},
+)
+
+
+def _feed(h, *arrays) -> None:
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+
+
+def env_digest() -> str:
+    """Observations, rewards and every info value of seeded laps with a seeded random policy."""
+    from lcbench.env import LaneChangeEnv
+
+    h = hashlib.sha256()
+    for config in LAPS:
+        env = LaneChangeEnv(config=config)
+        for seed in (0, 1):
+            obs, info = env.reset(seed=seed)
+            rng = np.random.default_rng(seed)
+            done = False
+            while not done:
+                _feed(h, obs["grid"], obs["ego"])
+                h.update(json.dumps(info, sort_keys=True).encode())
+                obs, reward, terminated, truncated, info = env.step(int(rng.integers(3)))
+                _feed(h, np.float64(reward))
+                done = terminated or truncated
+    return h.hexdigest()[:16]
+
+
+def learner_digest() -> str:
+    """Losses, epsilon and final weights of the DQN agent fed a fixed stream of transitions."""
+    from lcbench.agents.dqn import DQNAgent
+    from lcbench.config import AgentConfig
+
+    torch.manual_seed(0)
+    agent = DQNAgent(AgentConfig(memory_size=300))
+    g = torch.Generator().manual_seed(1)
+    h = hashlib.sha256()
+    for i in range(400):
+        transition = TensorDict(
+            {
+                "grid": torch.rand(1, 45, 3, generator=g) * 2 - 1,
+                "ego": torch.rand(1, 3, generator=g),
+                "action": torch.randint(0, 3, (1,), generator=g),
+                "next": {
+                    "grid": torch.rand(1, 45, 3, generator=g) * 2 - 1,
+                    "ego": torch.rand(1, 3, generator=g),
+                    "reward": torch.randn(1, 1, generator=g),
+                    "done": torch.tensor([[i % 50 == 49]]),
+                    "terminated": torch.tensor([[i % 97 == 96]]),
+                },
+            },
+            [1],
+        )
+        agent.decisions += 1
+        agent.memory.add(transition)
+        if agent.memory.ready():
+            _feed(h, np.float64(agent.update()))
+        _feed(h, np.float64(agent.epsilon(i // 40)))
+    for key, value in sorted(agent.loss.state_dict().items()):
+        h.update(key.encode())
+        _feed(h, value.numpy())
+    return h.hexdigest()[:16]
+
+
+def training_digest() -> str:
+    """Episode records and the final Q-network of a short real training run (env and learner)."""
+    from lcbench.agents.dqn import train_dqn
+    from lcbench.config import Config
+
+    cfg = Config()
+    cfg.env.lap_length_m = 150.0
+    cfg.agent.memory_size = 500
+    cfg.agent.epsilon.decay = 0.99
+    cfg.train.episodes, cfg.train.checkpoint_every = 2, 1
+    cfg.seed = 7
+    checkpoints = []
+    _, records, _ = train_dqn(cfg, lambda state, _: checkpoints.append(state), progress=False)
+    h = hashlib.sha256(json.dumps(records, sort_keys=True).encode())
+    for key, value in sorted(checkpoints[-1]["q_network"].items()):
+        h.update(key.encode())
+        _feed(h, value.numpy())
+    return h.hexdigest()[:16]
+
+
+def current() -> dict:
+    from lcbench import semantics
+
+    return {
+        "versions": {"env": semantics.ENV, "learner": semantics.LEARNER},
+        "digests": {
+            "env": env_digest(),
+            "learner": learner_digest(),
+            "training": training_digest(),
+        },
+    }
+
+
+def test_behaviour_changes_come_with_a_semantics_bump():
+    stored = json.loads(GOLDEN.read_text())
+    now = current()
+    versions, digests = stored["versions"], stored["digests"]
+    assert now["versions"] == versions, (
+        f"lcbench.semantics is {now['versions']}, {GOLDEN.name} records {versions}: after a bump,"
+        " regenerate the golden digests (python tests/test_semantics.py --write) in the same"
+        " commit"
+    )
+    assert now["digests"]["env"] == digests["env"], (
+        "the environment's laps changed but lcbench.semantics.ENV did not: bump it (and rerun"
+        " what it invalidates) or undo the change"
+    )
+    assert now["digests"]["learner"] == digests["learner"], (
+        "the learner's updates changed but lcbench.semantics.LEARNER did not: bump it"
+    )
+    assert now["digests"]["training"] == digests["training"], (
+        "a training run changed although neither the env's laps nor the learner's updates did"
+        " (the training loop?): bump lcbench.semantics.LEARNER"
+    )
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python tests/test_semantics.py --write")
+    GOLDEN.parent.mkdir(exist_ok=True)
+    GOLDEN.write_text(json.dumps(current(), indent=2) + "\n")
+    print(GOLDEN.read_text())

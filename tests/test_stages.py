@@ -1,0 +1,66 @@
+"""The stages' contract with the store: what is found again, skipped, resumed or refused."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from lcbench import semantics, tracking
+from lcbench.config import Config
+from lcbench.names import GIT_COMMIT_TAG
+from lcbench.stages import train_stage
+
+
+@pytest.fixture
+def store(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = tracking.connect(uri)
+    return client, tracking.ensure_experiment(client, "stages", uri)
+
+
+def small(method: str = "dqn") -> Config:
+    cfg = Config()
+    cfg.method.name = method
+    cfg.env.lap_length_m = 150.0
+    cfg.agent.memory_size = 500
+    cfg.train.episodes, cfg.train.checkpoint_every = 1, 1
+    cfg.progress = False
+    return cfg
+
+
+def test_the_config_hash_carries_the_semantics_versions(monkeypatch):
+    learned, baseline = small("dqn"), small("keep_lane")
+    before = tracking.config_hash(learned), tracking.config_hash(baseline, "test")
+    monkeypatch.setattr(semantics, "LEARNER", semantics.LEARNER + 1)
+    assert tracking.config_hash(learned) != before[0]
+    assert tracking.config_hash(baseline, "test") == before[1]  # no learner in a baseline
+    monkeypatch.setattr(semantics, "ENV", semantics.ENV + 1)
+    assert tracking.config_hash(baseline, "test") != before[1]
+    tags = tracking.run_tags(learned, tracking.run_labels(learned), "train")
+    assert tags["lcbench.semantics"] == f"env={semantics.ENV},learner={semantics.LEARNER}"
+
+
+def test_a_finished_run_of_another_commit_is_reused_with_one_line(store, caplog):
+    client, exp_id = store
+    cfg = small()
+    labels = tracking.run_labels(cfg)
+    tags = {**tracking.run_tags(cfg, labels, "train"), GIT_COMMIT_TAG: "0123456789abcdef"}
+    run = tracking.start_run(client, exp_id, "old", tags)
+    run.finish()
+    with caplog.at_level(logging.INFO, logger="lcbench"):
+        result = train_stage(cfg, client, exp_id, labels, progress=False)
+    assert result.status == "skipped" and result.run_id == run.run_id
+    lines = [r.getMessage() for r in caplog.records if "made at commit" in r.getMessage()]
+    assert len(lines) == 1 and "0123456789ab" in lines[0] and run.run_id in lines[0]
+
+
+def test_a_run_of_other_semantics_is_not_reused(store, monkeypatch):
+    client, exp_id = store
+    cfg = small()
+    labels = tracking.run_labels(cfg)
+    old = tracking.start_run(client, exp_id, "old", tracking.run_tags(cfg, labels, "train"))
+    old.finish()
+    monkeypatch.setattr(semantics, "LEARNER", semantics.LEARNER + 1)
+    result = train_stage(cfg, client, exp_id, labels, progress=False)
+    assert result.status == "finished" and result.run_id != old.run_id
