@@ -6,9 +6,11 @@ PY := $(BIN)/python
 export SDL_VIDEODRIVER := dummy
 export MPLBACKEND := Agg
 
-.PHONY: help setup test test-fast lint format bench smoke reproduce ablation report ui server clean
+.PHONY: help setup test test-fast lint format bench smoke reproduce ablation report ui server clean mutate
 SMOKE := outputs/smoke
 PORT ?= 5000
+MUTATE_JOBS ?= 2
+MUTANTS ?=
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
@@ -27,6 +29,15 @@ test: setup  ## run every test, the slow end-to-end smoke included
 
 test-fast: setup  ## unit tests only
 	$(PY) -m pytest -q -m "not slow"
+
+$(BIN)/mutmut: pyproject.toml | setup
+	$(PY) -m pip install --quiet -e ".[dev,mutate]"
+	@touch $@
+
+mutate: $(BIN)/mutmut  ## mutation testing of the rule modules, then the survivors (hours; docs/testing.md)
+	set -f; $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTANTS)
+	@echo "=== mutants not killed (mutmut show <name> for the diff):"
+	@$(BIN)/mutmut results | { grep -v ': not checked$$' || echo "    none"; }
 
 lint: setup  ## ruff lint and format check
 	$(BIN)/ruff check .
