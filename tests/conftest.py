@@ -114,6 +114,19 @@ class MlflowServer:
             time.sleep(0.2)
 
 
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """The stages set torch's thread count for the whole process (configure_process); put it
+    back after each test, so that no test runs with another's setting (float reductions, and
+    so golden digests, depend on it) and the outcome does not depend on the tests' order."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def mlflow_server(tmp_path_factory):
     """A started MlflowServer (see the class), shared by a module's tests (a server takes a
