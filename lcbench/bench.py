@@ -338,7 +338,7 @@ def training_throughput(
     in_checkpoints = t["tracking_seconds_in_checkpoints"]
     parts = {
         "simulation": t["share_simulation"] * seconds,
-        "TorchRL plumbing (collector, policy, buffers)": t["share_collector"] * seconds,
+        "acting, memories, bookkeeping": t["share_plumbing"] * seconds,
         "gradient updates": t["share_update"] * seconds,
         "checkpoints (build, torch.save)": t["share_checkpoint"] * seconds - in_checkpoints,
         "MLflow (every store call)": t["tracking_seconds"],

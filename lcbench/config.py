@@ -9,6 +9,7 @@ together. Each refusal is a one-line `ConfigError` naming the dotted key.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass, field
 
@@ -84,7 +85,8 @@ class Config:
     test: TestConfig = field(default_factory=TestConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     seed: int = number(0, 0, MAX_SEED)
-    threads: int = number(1, 1, 256, doc="torch threads of one run")
+    seeds: list[int] = field(default_factory=list)  # train these seeds together (each a run)
+    threads: int = number(1, 1, 256, doc="torch threads of one job")
     progress: bool = True
     experiment_name: str = "adhoc"
 
@@ -106,10 +108,20 @@ def validate(cfg: Config) -> Config:
         fail("agent.memory_size", agent.memory_size, "smaller than a batch")
     if agent.epsilon.floor > agent.epsilon.start:
         fail("agent.epsilon.floor", agent.epsilon.floor, "must not exceed agent.epsilon.start")
+    for seed in cfg.seeds:
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+            fail("seeds", cfg.seeds, f"expected seeds in [0, {MAX_SEED}]")
+    if len(set(cfg.seeds)) != len(cfg.seeds):
+        fail("seeds", cfg.seeds, "a seed appears twice")
     check_name("tracking.experiment", cfg.tracking.experiment)
     check_name("experiment_name", cfg.experiment_name)
     check_env_config(cfg.env, "env.")
     return cfg
+
+
+def per_seed(cfg: Config) -> list[Config]:
+    """The config of each run a job makes: one per seed of `seeds` (or just `seed`)."""
+    return [dataclasses.replace(cfg, seed=s, seeds=[]) for s in (cfg.seeds or [cfg.seed])]
 
 
 __all__ = [
@@ -122,5 +134,6 @@ __all__ = [
     "TestConfig",
     "TrackingConfig",
     "TrainConfig",
+    "per_seed",
     "validate",
 ]

@@ -105,7 +105,7 @@ PERF_TOTALS = ("seconds", "cpu_seconds", "decisions", "updates")
 PERF_SHARES = {
     "update": "Update",
     "simulation": "Simulation",
-    "collector": "TorchRL collector",
+    "plumbing": "Acting, memories, bookkeeping",
     "checkpoint": "Checkpoints",
     "tracking": "MLflow",
     "other": "Other",

@@ -9,4 +9,4 @@ versions, so a change of behaviour without a bump fails, and a bump shows in rev
 """
 
 ENV = 1
-LEARNER = 1
+LEARNER = 2

@@ -29,7 +29,7 @@ def test_every_bench_section_prints():
         "decisions per CPU-second",
         "per update (batch 16):",
         "simulation:",
-        "TorchRL plumbing",
+        "acting, memories, bookkeeping",
         "gradient updates:",
         "checkpoints",
         "MLflow",

@@ -396,7 +396,7 @@ def test_compute_table_sums_what_the_runs_logged(report):
     # 5 runs x 300 s at 60% and the resumed run's 100 s at 50% + 200 s at 80%, over 1800 s.
     assert train["share_update"] == pytest.approx(1110 / 1800)
     assert train["share_update"] + train["share_simulation"] == pytest.approx(1.0)
-    assert pd.isna(train["share_collector"])
+    assert pd.isna(train["share_plumbing"])
     test = table.loc[("paper_table", "test")]
     assert test["runs"] == 9 and test["timed_runs"] == 9 and pd.isna(test["decisions_per_s"])
     assert table.loc[("reward_ablation", "test")]["runs"] == 4

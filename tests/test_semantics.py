@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
 GOLDEN = Path(__file__).with_name("golden") / "semantics.json"
 LAPS = (
@@ -53,38 +52,34 @@ def env_digest() -> str:
 
 
 def learner_digest() -> str:
-    """Losses, epsilon and final weights of the DQN agent fed a fixed stream of transitions."""
-    from lcbench.agents.dqn import DQNAgent
+    """Losses, epsilon and final weights of two agents (one job) fed a fixed transition stream."""
+    from lcbench.agents.dqn import DQNLearner
+    from lcbench.agents.replay import Transitions
     from lcbench.config import AgentConfig
 
-    torch.manual_seed(0)
-    agent = DQNAgent(AgentConfig(memory_size=300))
+    torch.set_num_threads(1)
+    learner = DQNLearner(AgentConfig(memory_size=300), seeds=[0, 1])
     g = torch.Generator().manual_seed(1)
     h = hashlib.sha256()
     for i in range(400):
-        transition = TensorDict(
-            {
-                "grid": torch.rand(1, 45, 3, generator=g) * 2 - 1,
-                "ego": torch.rand(1, 3, generator=g),
-                "action": torch.randint(0, 3, (1,), generator=g),
-                "next": {
-                    "grid": torch.rand(1, 45, 3, generator=g) * 2 - 1,
-                    "ego": torch.rand(1, 3, generator=g),
-                    "reward": torch.randn(1, 1, generator=g),
-                    "done": torch.tensor([[i % 50 == 49]]),
-                    "terminated": torch.tensor([[i % 97 == 96]]),
-                },
-            },
-            [1],
+        transition = Transitions(
+            grid=torch.rand(2, 45, 3, generator=g) * 2 - 1,
+            ego=torch.rand(2, 3, generator=g),
+            action=torch.randint(0, 3, (2,), generator=g),
+            reward=torch.randn(2, generator=g),
+            next_grid=torch.rand(2, 45, 3, generator=g) * 2 - 1,
+            next_ego=torch.rand(2, 3, generator=g),
+            terminated=torch.tensor([i % 97 == 96, i % 89 == 88]),
         )
-        agent.decisions += 1
-        agent.memory.add(transition)
-        if agent.memory.ready():
-            _feed(h, np.float64(agent.update()))
-        _feed(h, np.float64(agent.epsilon(i // 40)))
-    for key, value in sorted(agent.loss.state_dict().items()):
-        h.update(key.encode())
-        _feed(h, value.numpy())
+        learner.store(transition, [0, 1])
+        for agent, loss in sorted(learner.update([0, 1] if i % 5 else [1]).items()):
+            _feed(h, np.float64(loss), np.int64(agent))
+        _feed(h, np.float64(learner.epsilon(0, i // 40)))
+        _feed(h, np.array(learner.act(transition.grid, transition.ego, [0.3, 0.3])))
+    for agent in (0, 1):
+        for key, value in sorted(learner.q_network(agent).items()):
+            h.update(key.encode())
+            _feed(h, value.numpy())
     return h.hexdigest()[:16]
 
 
@@ -93,6 +88,7 @@ def training_digest() -> str:
     from lcbench.agents.dqn import train_dqn
     from lcbench.config import Config
 
+    torch.set_num_threads(1)
     cfg = Config()
     cfg.env.lap_length_m = 150.0
     cfg.agent.memory_size = 500
@@ -100,7 +96,9 @@ def training_digest() -> str:
     cfg.train.episodes, cfg.train.checkpoint_every = 2, 1
     cfg.seed = 7
     checkpoints = []
-    _, records, _ = train_dqn(cfg, lambda state, _: checkpoints.append(state), progress=False)
+    _, (records,), _ = train_dqn(
+        [cfg], lambda agent, state, _: checkpoints.append(state), progress=False
+    )
     h = hashlib.sha256(json.dumps(records, sort_keys=True).encode())
     for key, value in sorted(checkpoints[-1]["q_network"].items()):
         h.update(key.encode())

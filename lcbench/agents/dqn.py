@@ -1,235 +1,362 @@
-"""DQN training on TorchRL, as in docs/paper.md: one gradient update per decision.
+"""DQN as in docs/paper.md, for K agents (one per seed) trained in lockstep in one process.
 
-Read top to bottom: `DQNAgent` holds the learner (QValueActor, DQNLoss with a delayed target
-network, HardUpdate, Adam, the replay memory); `train_dqn` runs a TorchRL `Collector` one frame
-at a time, stores each transition, updates once the memories hold a batch, and hands a
-checkpoint plus the episodes it covers to the caller every few episodes.
+Read top to bottom: `DQNLearner` holds K agents: their online and target networks (one flat
+tensor each, `StackedQNet`), Adam moments, replay memories and random streams, and makes one
+forward pass to act and one batched update for all of them. `train_dqn` drives K laps
+(`lcbench.env.laps`), one decision per lap per step: act, step, store, update, and at the end
+of an agent's episode its record and, every few episodes, its checkpoint.
+
+Each agent's results do not depend on K or on which seeds share the process (tested bitwise):
+its network starts from its own seed, it draws exploration and replay samples from its own
+generators, and every operation that mixes agents is elementwise or a batched matrix product
+that treats each agent's slice alone. K = 1 is the single-seed run.
+
+TorchRL's parts used: its TD(0) return and distance loss (the arithmetic of `DQNLoss`), and
+`QValueActor` for the greedy policy of a trained network. Its collector and replay buffers are
+not: the collector's per-frame TensorDict plumbing cost ~1.5 ms per decision (as much as the
+simulation) and cannot hold back the lap of an agent that is done; the buffers hold one memory
+of one agent each (see `lcbench.agents.replay`).
 """
 
 from __future__ import annotations
 
-import random
+import hashlib
+import math
 from collections.abc import Callable
 
 import numpy as np
 import torch
-from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
-from torchrl.envs.utils import ExplorationType
-from torchrl.modules import EGreedyModule
-from torchrl.objectives import HardUpdate
+from torchrl.objectives.utils import distance_loss
+from torchrl.objectives.value.functional import td0_return_estimate
 from tqdm import tqdm
 
-from lcbench.agents.envs import episode_metrics, make_torchrl_env
 from lcbench.agents.epsilon import make_schedule
-from lcbench.agents.loss import LeanDQNLoss
-from lcbench.agents.network import make_actor
-from lcbench.agents.replay import Memory
+from lcbench.agents.network import LaneChangeQNet, StackedQNet, make_actor
+from lcbench.agents.optim import StackedAdam
+from lcbench.agents.replay import StackedMemory, Transitions
 from lcbench.config import AgentConfig, Config
+from lcbench.env.laps import make_laps
+from lcbench.names import EPISODE_INFO
 from lcbench.timing import Stopwatch
 
+CHECKPOINT_FORMAT = 2
 
-class DQNAgent:
-    """The learner: online and target Q-networks, loss, optimizer, memories, counters."""
 
-    def __init__(self, cfg: AgentConfig) -> None:
-        self.cfg = cfg
-        self.actor = make_actor()
-        self.loss = LeanDQNLoss(self.actor)  # DQNLoss, bitwise, without its TensorDict plumbing
-        self.loss.make_value_estimator(gamma=cfg.gamma)
-        self.target_updater = HardUpdate(
-            self.loss, value_network_update_interval=cfg.target_update_every
-        )
-        # fused: one kernel for all parameters, ~0.5 ms less per update on one core
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, fused=True)
-        self.memory = Memory(cfg.memory_size, cfg.batch_size, two=cfg.two_memories)
+class Diverged(RuntimeError):
+    """An agent's loss or weights stopped being finite; the message is one line."""
+
+
+def stream_seed(seed: int, stream: str) -> int:
+    """A seed for one of an agent's random streams, distinct per (seed, stream)."""
+    digest = hashlib.sha256(f"lcbench:{seed}:{stream}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & (2**63 - 1)
+
+
+def _init_net(seed: int) -> LaneChangeQNet:
+    """The network of the agent with this seed, initialised as torch does, from the seed."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return LaneChangeQNet()
+
+
+class DQNLearner:
+    """K DQN agents: networks, target networks, Adam, memories, random streams, counters."""
+
+    def __init__(self, cfg: AgentConfig, seeds: list[int]) -> None:
+        self.cfg, self.seeds = cfg, list(seeds)
+        k = len(self.seeds)
+        self.online = StackedQNet.from_nets([_init_net(s) for s in self.seeds])
+        self.target = StackedQNet(self.online.flat.clone(), requires_grad=False)
+        self.adam = StackedAdam(self.online.flat, cfg.lr)
+        self.memory = StackedMemory(k, cfg.memory_size, cfg.batch_size, cfg.two_memories)
+        self.explore_rng = [torch.Generator().manual_seed(stream_seed(s, "explore")) for s in seeds]
+        self.replay_rng = [torch.Generator().manual_seed(stream_seed(s, "replay")) for s in seeds]
         self.epsilon_of = make_schedule(cfg.epsilon)
-        self.explore = EGreedyModule(self.actor.spec, eps_init=1.0, eps_end=1.0)
-        self.policy = TensorDictSequential(self.actor, self.explore)
-        self.updates = 0
-        self.decisions = 0
+        self.updates = [0] * k
+        self.decisions = [0] * k
+        self.target_counter = [0] * k
 
-    def epsilon(self, episode: int) -> float:
-        return self.epsilon_of(self.updates, episode)
+    def __len__(self) -> int:
+        return len(self.seeds)
 
-    def update(self) -> float:
-        """One gradient step on a batch from the memories; the target pass has no gradient."""
-        batch = self.memory.sample()
-        loss = self.loss(batch)["loss"]
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
-        self.target_updater.step()
-        self.updates += 1
-        return float(loss.detach())
+    def epsilon(self, agent: int, episode: int) -> float:
+        return self.epsilon_of(self.updates[agent], episode)
 
-    def state_dict(self) -> dict:
+    @torch.no_grad()
+    def act(self, grid: torch.Tensor, ego: torch.Tensor, eps: list[float | None]):
+        """epsilon-greedy actions (one per agent; None where eps is None) from one forward
+        pass over every agent's network, each on its own observation grid[k], ego[k]."""
+        greedy = self.online(grid.unsqueeze(1), ego.unsqueeze(1)).argmax(-1).flatten().tolist()
+        actions: list[int | None] = []
+        for agent, epsilon in enumerate(eps):
+            if epsilon is None:
+                actions.append(None)
+                continue
+            g = self.explore_rng[agent]
+            explore = float(torch.rand((), generator=g)) < epsilon
+            random_action = int(torch.randint(3, (), generator=g))
+            actions.append(random_action if explore else greedy[agent])
+        return actions
+
+    def store(self, transitions: Transitions, agents: list[int]) -> None:
+        self.memory.add(transitions, torch.tensor(agents, dtype=torch.int64))
+        for agent in agents:
+            self.decisions[agent] += 1
+
+    def update(self, agents: list[int]) -> dict[int, float]:
+        """One gradient step for each of `agents` whose memories hold a batch; its loss."""
+        ready = self.memory.ready()
+        mask = torch.zeros(len(self), dtype=torch.bool)
+        mask[agents] = True
+        ready &= mask
+        if not ready.any():
+            return {}
+        batch = self.memory.sample(ready, self.replay_rng)
+        q = self.online(batch.grid, batch.ego)
+        q = q.gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            next_q = self.target(batch.next_grid, batch.next_ego).max(-1).values
+            target = td0_return_estimate(
+                self.cfg.gamma, next_q, batch.reward, terminated=batch.terminated
+            )
+        loss = distance_loss(q, target, "l2").mean(-1)  # (K,): each agent's mean over its batch
+        params = list(self.online.params.values())
+        grads = torch.autograd.grad(loss[ready].sum(), params)
+        self.adam.step(self.online.flat_grad(grads), ready)
+        stepped = ready.nonzero().flatten().tolist()
+        due = torch.zeros(len(self), dtype=torch.bool)
+        for agent in stepped:
+            self.updates[agent] += 1
+            self.target_counter[agent] += 1
+            if self.target_counter[agent] == self.cfg.target_update_every:
+                self.target_counter[agent] = 0
+                due[agent] = True
+        if due.any():
+            self.target.copy_from(self.online, due)
+        values = loss.detach().tolist()
+        return {agent: values[agent] for agent in stepped}
+
+    def finite(self, agent: int) -> bool:
+        return bool(torch.isfinite(self.online.flat[agent]).all())
+
+    def q_network(self, agent: int) -> dict:
+        """The agent's greedy network as a TorchRL QValueActor's state dict (checkpoints)."""
+        return make_actor(self.online.to_net(agent)).state_dict()
+
+    def state_dict(self, agent: int) -> dict:
         return {
-            "loss_module": self.loss.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "target_counter": self.target_updater.counter,
-            "memory": self.memory.state_dict(),
-            "updates": self.updates,
-            "decisions": self.decisions,
+            "online": self.online.flat[agent].clone(),
+            "target": self.target.flat[agent].clone(),
+            "adam": self.adam.state_dict(agent),
+            "memory": self.memory.state_dict(agent),
+            "rng": {
+                "explore": self.explore_rng[agent].get_state(),
+                "replay": self.replay_rng[agent].get_state(),
+            },
+            "updates": self.updates[agent],
+            "decisions": self.decisions[agent],
+            "target_counter": self.target_counter[agent],
         }
 
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss_module"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.target_updater.counter = state["target_counter"]
-        self.memory.load_state_dict(state["memory"])
-        self.updates = state["updates"]
-        self.decisions = state["decisions"]
+    def load_state_dict(self, agent: int, state: dict) -> None:
+        with torch.no_grad():
+            self.online.flat[agent] = state["online"]
+            self.target.flat[agent] = state["target"]
+        self.adam.load_state_dict(agent, state["adam"])
+        self.memory.load_state_dict(agent, state["memory"])
+        self.explore_rng[agent].set_state(state["rng"]["explore"])
+        self.replay_rng[agent].set_state(state["rng"]["replay"])
+        self.updates[agent] = state["updates"]
+        self.decisions[agent] = state["decisions"]
+        self.target_counter[agent] = state["target_counter"]
 
 
-def rng_state() -> dict:
-    """Python, numpy and torch RNG states in a form `torch.load(weights_only=True)` accepts."""
-    np_state = np.random.get_state()
-    return {
-        "python": random.getstate(),
-        "numpy": [np_state[0], torch.from_numpy(np_state[1].copy()), *np_state[2:]],
-        "torch": torch.get_rng_state(),
-    }
+PARTS = ("simulation", "plumbing", "update", "checkpoint")
 
 
-def set_rng_state(state: dict) -> None:
-    random.setstate(state["python"])
-    name, keys, *rest = state["numpy"]
-    np.random.set_state((name, keys.numpy(), *rest))
-    torch.set_rng_state(state["torch"])
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-PARTS = ("simulation", "collector", "update", "checkpoint")
-
-
-def timing_summary(watch: Stopwatch, decisions: int, updates: int) -> dict:
-    """What a training segment logs about its cost (`perf/*`): rates, per-update cost and the
-    share of its wall time per part (`collector` is TorchRL's plumbing, simulation excluded)."""
+def timing_summary(watch: Stopwatch, decisions: int, updates: int, agents: int) -> dict:
+    """What one agent's run logs about its cost (`perf/*`): its share (1 / agents) of the job's
+    time, its own decisions and updates, and the job's shares of time per part."""
     total, cpu = watch.wall["total"], watch.cpu["total"]
     parts = {p: watch.wall[p] for p in PARTS}
-    parts["collector"] -= parts["simulation"]  # the collector's wall time holds the env's steps
     other = total - sum(parts.values())
+    seconds, cpu_seconds = total / agents, cpu / agents
     return {
+        "agents": agents,
         "decisions": decisions,
         "updates": updates,
-        "seconds": total,
-        "cpu_seconds": cpu,
-        "decisions_per_s": decisions / total if total else 0.0,
-        "decisions_per_cpu_s": decisions / cpu if cpu else 0.0,
-        "update_ms": 1e3 * watch.wall["update"] / updates if updates else 0.0,
-        "update_cpu_ms": 1e3 * watch.cpu["update"] / updates if updates else 0.0,
+        "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
+        "decisions_per_s": decisions / seconds if seconds else 0.0,
+        "decisions_per_cpu_s": decisions / cpu_seconds if cpu_seconds else 0.0,
+        "update_ms": 1e3 * watch.wall["update"] / agents / updates if updates else 0.0,
+        "update_cpu_ms": 1e3 * watch.cpu["update"] / agents / updates if updates else 0.0,
         **{f"share_{p}": parts[p] / total for p in PARTS if total},
         "share_other": other / total if total else 0.0,
     }
 
 
-# on_checkpoint(checkpoint, new_episode_records) -> None: save it, then log the records.
-CheckpointFn = Callable[[dict, list[dict]], None]
+# on_checkpoint(agent, checkpoint, new_episode_records): save it, then log the records.
+CheckpointFn = Callable[[int, dict, list[dict]], None]
+# on_done(agent, error or None): the agent finished its episodes, or stopped on an error.
+DoneFn = Callable[[int, Exception | None], None]
 
 
 def train_dqn(
-    cfg: Config,
+    cfgs: list[Config],
     on_checkpoint: CheckpointFn,
-    resume: dict | None = None,
+    resumes: list[dict | None] | None = None,
     progress: bool = True,
-) -> tuple[DQNAgent, list[dict], dict]:
-    """Train for `cfg.train.episodes`; returns (agent, episode records, timing).
+    on_done: DoneFn | None = None,
+) -> tuple[DQNLearner, list[list[dict]], list[dict]]:
+    """Train one agent per config (the configs differ in their seed only) for
+    `train.episodes` each; returns (learner, episode records and timing per agent).
 
-    `resume` is a checkpoint from a previous call with the same config: the run continues at
-    the episode after it, from the same networks, memories, counters and RNG states, so it
-    produces exactly the episodes the uninterrupted run would have.
+    `resumes[k]` is agent k's checkpoint from an earlier call: it continues at the episode
+    after it, from the same networks, memories, counters and random streams, so it produces
+    exactly the episodes the uninterrupted run would have.
     """
-    seed_everything(cfg.seed)
-    agent = DQNAgent(cfg.agent)
-    records: list[dict] = []
-    episode = 0
-    if resume is not None:
-        agent.load_state_dict(resume["agent"])
-        records = list(resume["records"])
-        episode = resume["episode"]
-    episodes = cfg.train.episodes
+    base, k_agents = cfgs[0], len(cfgs)
+    resumes = resumes or [None] * k_agents
+    learner = DQNLearner(base.agent, [c.seed for c in cfgs])
+    records: list[list[dict]] = [[] for _ in cfgs]
+    episode = [0] * k_agents
+    for agent, state in enumerate(resumes):
+        if state is not None:
+            learner.load_state_dict(agent, state["agent"])
+            records[agent] = list(state["records"])
+            episode[agent] = state["episode"]
+    episodes = base.train.episodes
     watch = Stopwatch()
-    if episode >= episodes:
-        return agent, records, timing_summary(watch, 0, 0)
-
-    decisions_before, updates_before = agent.decisions, agent.updates
+    before = [(learner.decisions[a], learner.updates[a]) for a in range(k_agents)]
     with watch("total"):
-        env, seeded = make_torchrl_env(cfg.env, cfg.seed, "train", first_episode=episode)
-        collector = Collector(
-            env,
-            agent.policy,
-            frames_per_batch=1,
-            total_frames=-1,
-            exploration_type=ExplorationType.RANDOM,
-            auto_register_policy_transforms=False,  # the Q-network is not recurrent
+        active = [e < episodes for e in episode]
+        with watch("simulation"):
+            laps = make_laps(base.env, learner.seeds, "train")
+            obs = [laps.reset(a, episode[a])[0] if active[a] else None for a in range(k_agents)]
+        bar = tqdm(
+            total=episodes * k_agents,
+            initial=sum(episode),
+            desc="train",
+            leave=False,
+            disable=not progress,
         )
-        if resume is not None:
-            set_rng_state(resume["rng"])
-        agent.explore.eps.fill_(agent.epsilon(episode))
-        bar = tqdm(total=episodes, initial=episode, desc="train", disable=not progress, leave=False)
-        losses, pending = [], []
-        sim_before = seeded.sim_seconds
-        frames = iter(collector)
-        while episode < episodes:
-            with watch("collector"):  # collect one decision (its simulation is split out below)
-                td = next(frames)
-                agent.decisions += 1
-                agent.memory.add(td)  # store
-            if agent.memory.ready():
-                with watch("update"):
-                    losses.append(agent.update())
-            agent.explore.eps.fill_(agent.epsilon(episode))
-            if not bool(td["next", "done"]):
-                continue
-            # end of episode: its record, epsilon for the next one, a checkpoint every few
-            record = {
-                "episode": episode,
-                **episode_metrics(td["next", "episode_stats"]),
-                "return": float(td["next", "episode_reward"]),
-                "epsilon": agent.epsilon(episode),
-                "updates": agent.updates,
-                "loss": float(np.mean(losses)) if losses else None,
-            }
-            records.append(record)
-            pending.append(record)
-            episode += 1
-            losses = []
-            agent.explore.eps.fill_(agent.epsilon(episode))
-            _show(bar, records)
-            if episode % cfg.train.checkpoint_every == 0 or episode == episodes:
-                with watch("checkpoint"):
-                    on_checkpoint(make_checkpoint(agent, records, episode), pending)
-                pending = []
-        collector.shutdown()
+        returns, losses = [0.0] * k_agents, [[] for _ in cfgs]
+        pending: list[list[dict]] = [[] for _ in cfgs]
+        blank = {"grid": np.ones((45, 3), np.float32), "ego": np.zeros(3, np.float32)}
+        while any(active):
+            with watch("plumbing"):  # act
+                seen = [o if o is not None else blank for o in obs]
+                grid = torch.from_numpy(np.stack([o["grid"] for o in seen]))
+                ego = torch.from_numpy(np.stack([o["ego"] for o in seen]))
+                eps = [
+                    learner.epsilon(a, episode[a]) if active[a] else None for a in range(k_agents)
+                ]
+                actions = learner.act(grid, ego, eps)
+            with watch("simulation"):
+                steps = laps.step(actions)
+            with watch("plumbing"):  # store
+                now = [a for a in range(k_agents) if active[a]]
+                next_obs = [s[0] if s is not None else blank for s in steps]
+                learner.store(_transitions(grid, ego, actions, steps, next_obs), now)
+            with watch("update"):
+                step_losses = learner.update(now)
+            for a in now:
+                next_o, reward, terminated, truncated, info = steps[a]
+                returns[a] += float(reward)
+                if a in step_losses:
+                    if not math.isfinite(step_losses[a]):
+                        _stop(a, active, on_done, learner, episode[a], step_losses[a])
+                        continue
+                    losses[a].append(step_losses[a])
+                obs[a] = next_o
+                if not (terminated or truncated):
+                    continue
+                # end of agent a's episode: its record, then the next lap or the end
+                record = {
+                    "episode": episode[a],
+                    **{name: float(info[key]) for name, key in EPISODE_INFO.items()},
+                    "return": returns[a],
+                    "epsilon": learner.epsilon(a, episode[a]),
+                    "updates": learner.updates[a],
+                    "loss": float(np.mean(losses[a])) if losses[a] else None,
+                }
+                records[a].append(record)
+                pending[a].append(record)
+                episode[a] += 1
+                returns[a], losses[a] = 0.0, []
+                bar.update(1)
+                _show(bar, records, episode)
+                if episode[a] % base.train.checkpoint_every == 0 or episode[a] == episodes:
+                    if not learner.finite(a):
+                        _stop(a, active, on_done, learner, episode[a], float("nan"))
+                        continue
+                    with watch("checkpoint"):
+                        on_checkpoint(
+                            a, make_checkpoint(learner, a, records[a], episode[a]), pending[a]
+                        )
+                    pending[a] = []
+                if episode[a] == episodes:
+                    active[a] = False
+                    if on_done is not None:
+                        on_done(a, None)
+                else:
+                    with watch("simulation"):
+                        obs[a] = laps.reset(a, episode[a])[0]
+        laps.close()
         bar.close()
-    watch.wall["simulation"] = seeded.sim_seconds - sim_before
-    decisions, updates = agent.decisions - decisions_before, agent.updates - updates_before
-    return agent, records, timing_summary(watch, decisions, updates)
+    timings = [
+        timing_summary(
+            watch,
+            learner.decisions[a] - before[a][0],
+            learner.updates[a] - before[a][1],
+            k_agents,
+        )
+        for a in range(k_agents)
+    ]
+    return learner, records, timings
 
 
-def _show(bar: tqdm, records: list[dict]) -> None:
-    recent = records[-10:]
-    bar.update(1)
-    bar.set_postfix(
-        eps=f"{recent[-1]['epsilon']:.3f}",
-        speed_mph_last10=f"{np.mean([r['avg_speed_mph'] for r in recent]):.1f}",
-        lane_changes_last10=f"{np.mean([r['lane_changes'] for r in recent]):.1f}",
+def _transitions(grid, ego, actions, steps, next_obs) -> Transitions:
+    return Transitions(
+        grid=grid,
+        ego=ego,
+        action=torch.tensor([a if a is not None else 0 for a in actions], dtype=torch.int64),
+        reward=torch.tensor([s[1] if s is not None else 0.0 for s in steps], dtype=torch.float32),
+        next_grid=torch.from_numpy(np.stack([o["grid"] for o in next_obs])),
+        next_ego=torch.from_numpy(np.stack([o["ego"] for o in next_obs])),
+        terminated=torch.tensor([bool(s[2]) if s is not None else False for s in steps]),
     )
 
 
-def make_checkpoint(agent: DQNAgent, records: list[dict], episode: int) -> dict:
-    """Everything a resumed run depends on, loadable with `torch.load(weights_only=True)`."""
+def _stop(agent, active, on_done, learner: DQNLearner, episode: int, value: float) -> None:
+    """Take a diverged agent out of the job; the caller marks its run FAILED."""
+    active[agent] = False
+    error = Diverged(
+        f"seed {learner.seeds[agent]} diverged in episode {episode} at update "
+        f"{learner.updates[agent]}: loss or weights = {value}; its run stops (lower agent.lr?)"
+    )
+    if on_done is None:
+        raise error
+    on_done(agent, error)
+
+
+def _show(bar: tqdm, records: list[list[dict]], episode: list[int]) -> None:
+    recent = [r for rs in records for r in rs[-10:]]
+    if recent:
+        bar.set_postfix(
+            episode=min(episode),
+            speed_mph_last10=f"{np.mean([r['avg_speed_mph'] for r in recent]):.1f}",
+            lane_changes_last10=f"{np.mean([r['lane_changes'] for r in recent]):.1f}",
+        )
+
+
+def make_checkpoint(learner: DQNLearner, agent: int, records: list[dict], episode: int) -> dict:
+    """Everything agent's resumed run depends on, loadable with `torch.load(weights_only=True)`."""
     return {
-        "format": 1,
+        "format": CHECKPOINT_FORMAT,
         "episode": episode,
-        "agent": agent.state_dict(),
+        "agent": learner.state_dict(agent),
         "records": [dict(r) for r in records],
-        "rng": rng_state(),
-        "q_network": agent.actor.state_dict(),
+        "q_network": learner.q_network(agent),
     }

@@ -6,8 +6,8 @@ from collections.abc import Callable
 
 from tqdm import tqdm
 
-from lcbench.agents.envs import make_gym_env
 from lcbench.env import EnvConfig
+from lcbench.env.laps import LoopedLaps
 from lcbench.names import EPISODE_INFO, TEST_SUMMARIES
 
 
@@ -19,13 +19,13 @@ def run_episodes(
     progress: bool = True,
 ) -> list[dict]:
     """Drive `make_policy(env)` for `episodes` test laps; one metrics dict per episode."""
-    env = make_gym_env(env_cfg, run_seed, "test")
+    laps = LoopedLaps(env_cfg, [run_seed], "test")
+    env = laps.envs[0]
     policy = make_policy(env)
     records = []
     bar = tqdm(range(episodes), desc="test", disable=not progress, leave=False)
     for episode in bar:
-        env.next_episode = episode
-        obs, info = env.reset()
+        obs, info = laps.reset(0, episode)
         done, total = False, 0.0
         while not done:
             obs, reward, terminated, truncated, info = env.step(policy(obs))
@@ -35,7 +35,7 @@ def run_episodes(
         record.update({name: float(info[key]) for name, key in EPISODE_INFO.items()})
         records.append(record)
         bar.set_postfix(speed=f"{record['avg_speed_mph']:.1f}", lc=int(record["lane_changes"]))
-    env.close()
+    laps.close()
     return records
 
 

@@ -1,6 +1,18 @@
-"""The paper's Q-network (docs/paper.md) and its TorchRL actor."""
+"""The paper's Q-network (docs/paper.md) for one agent or K agents at once, and its TorchRL actor.
+
+`LaneChangeQNet` is the network as a module (its parameters are the checkpoint's, named as
+`nn.Conv2d`/`nn.Linear` name them). `StackedQNet` holds the parameters of K such networks in one
+flat (K, P) tensor and evaluates all K in one pass, each on its own batch, with batched matrix
+products (`torch.baddbmm`): what makes K seeds in one process cheaper than K processes. Both go
+through `stacked_forward`, so there is one arithmetic path; a K = 1 module is the K = 1 case.
+
+The convolutions are matrix products over unfolded windows (valid, stride 1; tested equal to
+`nn.Conv2d`): at these sizes they beat oneDNN's convolution, and they batch over agents.
+"""
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -10,6 +22,7 @@ from torchrl.modules import QValueActor
 
 GRID_SHAPE = (45, 3)
 N_ACTIONS = 3
+CONV_OUT = 3 * (GRID_SHAPE[0] - 6) * (GRID_SHAPE[1] - 2)  # 3 x 39 x 1 = 117
 
 
 class LaneChangeQNet(nn.Module):
@@ -26,9 +39,8 @@ class LaneChangeQNet(nn.Module):
             nn.ReLU(),
             nn.Flatten(),
         )
-        conv_out = 3 * (GRID_SHAPE[0] - 6) * (GRID_SHAPE[1] - 2)  # 3 x 39 x 1
         self.head = nn.Sequential(
-            nn.Linear(conv_out + 3, 256),
+            nn.Linear(CONV_OUT + 3, 256),
             nn.ReLU(),
             nn.Linear(256, 64),
             nn.ReLU(),
@@ -37,53 +49,158 @@ class LaneChangeQNet(nn.Module):
 
     def forward(self, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         batch = grid.shape[:-2]
-        x = self._convolutions(grid.reshape(-1, *GRID_SHAPE))
-        x = torch.cat([x, ego.reshape(-1, 3)], dim=-1)
-        return self.head(x).reshape(*batch, N_ACTIONS)
+        stacked = {name: p.unsqueeze(0) for name, p in stacked_params(self).items()}
+        q = stacked_forward(stacked, grid.reshape(1, -1, *GRID_SHAPE), ego.reshape(1, -1, 3))
+        return q.reshape(*batch, N_ACTIONS)
 
-    def _convolutions(self, grid: torch.Tensor) -> torch.Tensor:
-        """`self.conv(grid[:, None])`, computed as matrix products over unfolded windows.
 
-        Same weights, same arithmetic (valid, stride 1); at these tiny sizes it is ~15% faster
-        on one core than oneDNN's convolution, forward and backward (tests check equality).
-        The first convolution's input (the observation) needs no gradient, so its windows keep
-        autograd's unfold.
-        """
-        conv1, conv2, conv3 = self.conv[0], self.conv[2], self.conv[4]
-        n, rows = grid.shape[0], GRID_SHAPE[0]
-        windows = grid.unfold(1, 4, 1).unfold(2, 2, 1)  # n, 42, 2, 4, 2
-        h = F.relu(
-            F.linear(windows.reshape(n, rows - 3, 2, 8), conv1.weight.reshape(64, 8), conv1.bias)
-        )
-        windows = _RowWindows.apply(h)  # n, 39, 512: (channel, kh, kw) of 4 rows x 2 columns
-        h = F.relu(F.linear(windows, conv2.weight.reshape(64, 512), conv2.bias))
-        h = F.relu(F.linear(h, conv3.weight.reshape(3, 64), conv3.bias))  # n, 39, 3
-        return h.transpose(1, 2).reshape(n, -1)  # channel-major, as nn.Flatten of (3, 39, 1)
+# The stacked layout of each parameter: (name in LaneChangeQNet, shape in the stacked forward).
+# conv2's windows are ordered (kh, kw, channel), so its weight is permuted to that order.
+LAYOUT = (
+    ("conv.0.weight", (64, 8)),
+    ("conv.0.bias", (64,)),
+    ("conv.2.weight", (64, 512)),
+    ("conv.2.bias", (64,)),
+    ("conv.4.weight", (3, 64)),
+    ("conv.4.bias", (3,)),
+    ("head.0.weight", (256, CONV_OUT + 3)),
+    ("head.0.bias", (256,)),
+    ("head.2.weight", (64, 256)),
+    ("head.2.bias", (64,)),
+    ("head.4.weight", (N_ACTIONS, 64)),
+    ("head.4.bias", (N_ACTIONS,)),
+)
+
+
+def _to_stacked(name: str, value: torch.Tensor) -> torch.Tensor:
+    if name == "conv.2.weight":  # (out, c, kh, kw) -> (out, kh, kw, c)
+        value = value.permute(0, 2, 3, 1)
+    return value.reshape(dict(LAYOUT)[name])
+
+
+def _from_stacked(name: str, value: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    if name == "conv.2.weight":
+        out, c, kh, kw = like.shape
+        return value.reshape(out, kh, kw, c).permute(0, 3, 1, 2).contiguous()
+    return value.reshape(like.shape)
+
+
+def _tensor(net: nn.Module, name: str) -> torch.Tensor:
+    """A weight by its dotted name, whether a parameter or, as TorchRL swaps target weights
+    in, a plain tensor attribute."""
+    owner, _, leaf = name.rpartition(".")
+    return getattr(net.get_submodule(owner), leaf)
+
+
+def stacked_params(net: LaneChangeQNet) -> dict[str, torch.Tensor]:
+    """The module's weights in the stacked forward's layout (views where possible)."""
+    return {name: _to_stacked(name, _tensor(net, name)) for name, _ in LAYOUT}
 
 
 class _RowWindows(torch.autograd.Function):
-    """The second convolution's input windows, `h.unfold(1, 4, 1).permute(0, 1, 3, 4, 2)` as
-    (n, rows - 3, 512), with a cheaper backward.
-
-    Autograd's `unfold_backward` for these overlapping windows took ~0.6 ms of a 5 ms update;
-    this backward sums the four overlapping row offsets with strided adds, from the last offset
-    to the first, the order `unfold_backward` sums them in, so the gradient is bitwise the
-    same (tested).
-    """
+    """The second convolution's input windows: h (n, 42, 128) -> (n, 39, 512), each window the
+    4 rows r..r+3 of (2 columns x 64 channels), with a cheap backward (four shifted adds of
+    contiguous row blocks instead of autograd's `unfold_backward`)."""
 
     @staticmethod
     def forward(ctx, h: torch.Tensor) -> torch.Tensor:
-        n, rows = h.shape[:2]
-        return h.unfold(1, 4, 1).permute(0, 1, 3, 4, 2).reshape(n, rows - 3, -1)
+        rows = h.shape[1] - 3
+        return torch.cat([h[:, k : k + rows] for k in range(4)], dim=2)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        n, windows = grad.shape[:2]
-        grad = grad.view(n, windows, 64, 4, 2).permute(0, 1, 4, 2, 3)  # n, 39, kw, c, kh
-        out = grad.new_zeros(n, windows + 3, 2, 64)
-        for kh in (3, 2, 1, 0):
-            out[:, kh : kh + windows] += grad[..., kh]
+        n, rows, width = grad.shape
+        blocks = grad.view(n, rows, 4, width // 4)
+        out = grad.new_zeros(n, rows + 3, width // 4)
+        for k in (3, 2, 1, 0):
+            out[:, k : k + rows] += blocks[:, :, k]
         return out
+
+
+def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """x (K, M, in) times each agent's weight (K, out, in), plus its bias (K, out)."""
+    return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+
+
+def stacked_forward(p: dict[str, torch.Tensor], grid: torch.Tensor, ego: torch.Tensor):
+    """Q-values (K, B, 3) of K agents' networks, agent k on its own batch grid[k], ego[k].
+
+    `p` maps LAYOUT's names to tensors with a leading agent dimension K.
+    """
+    k, b = grid.shape[:2]
+    rows = GRID_SHAPE[0]
+    windows = grid.reshape(k * b, *GRID_SHAPE).unfold(1, 4, 1).unfold(2, 2, 1)  # kb,42,2,4,2
+    h = F.relu(_linear(windows.reshape(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0")))
+    h = _RowWindows.apply(h.reshape(k * b, rows - 3, 128)).view(k, b * (rows - 6), 512)
+    h = F.relu(_linear(h, *_pair(p, "conv.2")))
+    h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*39, 3
+    h = h.reshape(k, b, rows - 6, 3).transpose(2, 3).reshape(k, b, CONV_OUT)  # channel-major
+    h = torch.cat([h, ego], dim=-1)
+    h = F.relu(_linear(h, *_pair(p, "head.0")))
+    h = F.relu(_linear(h, *_pair(p, "head.2")))
+    return _linear(h, *_pair(p, "head.4"))
+
+
+def _pair(p: dict[str, torch.Tensor], layer: str) -> tuple[torch.Tensor, torch.Tensor]:
+    return p[f"{layer}.weight"], p[f"{layer}.bias"]
+
+
+PARAMETERS = sum(math.prod(shape) for _, shape in LAYOUT)
+
+
+class StackedQNet:
+    """The parameters of K networks as one flat (K, PARAMETERS) tensor, with named views.
+
+    One flat tensor lets the optimizer treat all parameters of all agents in a few operations;
+    the views are leaves that autograd differentiates.
+    """
+
+    def __init__(self, flat: torch.Tensor, requires_grad: bool = True) -> None:
+        self.flat = flat
+        self.params: dict[str, torch.Tensor] = {}
+        offset = 0
+        for name, shape in LAYOUT:
+            size = math.prod(shape)
+            view = flat[:, offset : offset + size].view(flat.shape[0], *shape)
+            self.params[name] = view.requires_grad_(requires_grad)
+            offset += size
+
+    @classmethod
+    def from_nets(cls, nets: list[LaneChangeQNet], requires_grad: bool = True) -> StackedQNet:
+        with torch.no_grad():
+            rows = [
+                torch.cat([v.reshape(-1) for v in stacked_params(net).values()]) for net in nets
+            ]
+        return cls(torch.stack(rows), requires_grad)
+
+    def flat_grad(self, grads: list[torch.Tensor]) -> torch.Tensor:
+        """The gradients of `params` (in their order) as one (K, PARAMETERS) tensor."""
+        return torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1)
+
+    @property
+    def agents(self) -> int:
+        return self.flat.shape[0]
+
+    def __call__(self, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        return stacked_forward(self.params, grid, ego)
+
+    def copy_from(self, other: StackedQNet, agents: torch.Tensor) -> None:
+        """Copy the parameters of the agents where `agents` (K,) is True from `other`."""
+        with torch.no_grad():
+            self.flat[agents] = other.flat[agents]
+
+    def to_net(self, agent: int) -> LaneChangeQNet:
+        """Agent `agent`'s network as a LaneChangeQNet (for the greedy policy and checkpoints)."""
+        net = LaneChangeQNet()
+        with torch.no_grad():
+            for name, param in net.named_parameters():
+                param.copy_(_from_stacked(name, self.params[name][agent], param))
+        return net
+
+    def load_net(self, agent: int, net: LaneChangeQNet) -> None:
+        with torch.no_grad():
+            for name, value in stacked_params(net).items():
+                self.params[name][agent] = value
 
 
 def make_actor(net: LaneChangeQNet | None = None) -> QValueActor:

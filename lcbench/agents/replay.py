@@ -1,111 +1,117 @@
-"""Replay memories on TorchRL buffers: the code's two memories (8 + 8) or one uniform buffer.
+"""Replay memories of K agents: the code's two memories each (lane changes, keeping the lane).
 
-Checkpointing goes through `state_dict`/`load_state_dict` written here rather than the buffers'
-own, which save the whole preallocated storage (20,000 rows from the first transition on): only
-the filled part of each storage is saved, as plain tensors that `torch.load(weights_only=True)`
-accepts, with the writer's public state; the round trip is tested.
+Each field of each memory is one (K, capacity, ...) tensor, so one index operation stores or
+gathers the transitions of all K agents. TorchRL's replay buffers hold one memory of one agent
+each and index a TensorDict per sample: K x 2 of them would cost K x 2 calls per step where
+this costs a few. Each agent samples with its own generator, so its draws do not depend on how
+many agents share the process. Checkpoints hold an agent's filled rows only.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers import RandomSampler
 
-from lcbench.compat import storage_tensordict
-
-TRANSITION_KEYS = (
-    "grid",
-    "ego",
-    "action",
-    ("next", "grid"),
-    ("next", "ego"),
-    ("next", "reward"),
-    ("next", "done"),
-    ("next", "terminated"),
-)
+FIELDS = {  # name -> (shape of one transition's value, dtype)
+    "grid": ((45, 3), torch.float32),
+    "ego": ((3,), torch.float32),
+    "action": ((), torch.int64),
+    "reward": ((), torch.float32),
+    "next_grid": ((45, 3), torch.float32),
+    "next_ego": ((3,), torch.float32),
+    "terminated": ((), torch.bool),
+}
 
 
-def _buffer(size: int, batch: int) -> TensorDictReplayBuffer:
-    return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(size), sampler=RandomSampler(), batch_size=batch
-    )
+@dataclass
+class Transitions:
+    """One transition per agent (K rows), or a sampled batch per agent (K, B)."""
+
+    grid: torch.Tensor
+    ego: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_grid: torch.Tensor
+    next_ego: torch.Tensor
+    terminated: torch.Tensor
 
 
-class Memory:
-    """Lane-change and keep-lane transitions apart (`two=True`) or together.
+class StackedMemory:
+    """K agents' memories. With `two`, a transition whose action asked for a lane change (1 or
+    2) goes to the lane-change memory, the rest to the keep-lane one, and a batch is half from
+    each, so rare lane changes are not drowned out; else one uniform memory."""
 
-    A transition whose action asked for a lane change (1 or 2) goes to the lane-change memory.
-    Sampling draws half the batch from each memory, so rare lane changes are not drowned out.
-    """
+    def __init__(self, agents: int, size: int, batch_size: int, two: bool = True) -> None:
+        self.agents, self.size = agents, size
+        self.names = ("lane_change", "keep_lane") if two else ("all",)
+        self.per = batch_size // len(self.names)
+        self.data = {
+            name: {
+                f: torch.zeros(agents, size, *shape, dtype=dtype)
+                for f, (shape, dtype) in FIELDS.items()
+            }
+            for name in self.names
+        }
+        self.count = {name: torch.zeros(agents, dtype=torch.int64) for name in self.names}
+        self.cursor = {name: torch.zeros(agents, dtype=torch.int64) for name in self.names}
 
-    def __init__(self, size: int, batch_size: int, two: bool = True) -> None:
-        self.two = two
-        self.batch_size = batch_size
-        self._batch: TensorDictBase | None = None  # preallocated by the first `sample`
-        if two:
-            per = batch_size // 2
-            self.buffers = {"lane_change": _buffer(size, per), "keep_lane": _buffer(size, per)}
-        else:
-            self.buffers = {"all": _buffer(size, batch_size)}
+    def add(self, t: Transitions, agents: torch.Tensor) -> None:
+        """Store t's row k for each agent k in `agents` (a 1-D index tensor)."""
+        for name in self.names:
+            if name == "all":
+                chosen = agents
+            else:
+                lane_change = t.action[agents] != 0
+                chosen = agents[lane_change if name == "lane_change" else ~lane_change]
+            if not len(chosen):
+                continue
+            rows = self.cursor[name][chosen]
+            for field, column in self.data[name].items():
+                column[chosen, rows] = getattr(t, field)[chosen]
+            self.cursor[name][chosen] = (rows + 1) % self.size
+            self.count[name][chosen] = torch.clamp(self.count[name][chosen] + 1, max=self.size)
 
-    def add(self, transition: TensorDictBase) -> None:
-        """Store one transition (batch size [1]) from the collector."""
-        td = transition.select(*TRANSITION_KEYS)
-        if not self.two:
-            name = "all"
-        else:
-            name = "keep_lane" if int(td["action"].reshape(-1)[0]) == 0 else "lane_change"
-        self.buffers[name].extend(td)
+    def ready(self) -> torch.Tensor:
+        """(K,) True for the agents whose every memory holds its share of a batch."""
+        ok = torch.ones(self.agents, dtype=torch.bool)
+        for name in self.names:
+            ok &= self.count[name] >= self.per
+        return ok
 
-    def ready(self) -> bool:
-        """True once every memory holds at least its share of a batch."""
-        return all(len(b) >= b.batch_size for b in self.buffers.values())
-
-    def sample(self) -> TensorDictBase:
-        """A batch, half from each memory: the buffers' own samplers draw the indices.
-
-        The rows are gathered straight from the storages into one preallocated batch, which
-        every call overwrites (an update uses its batch before it samples the next one).
-        `TensorDictReplayBuffer.sample` plus `torch.cat` index a TensorDict per memory and
-        concatenate them, ~0.3 ms of a 5 ms update at batch 16 for the same rows; the indices,
-        and so the torch RNG stream, are the same (tested against them).
-        """
-        if self._batch is None:
-            parts = [b.sample() for b in self.buffers.values()]
-            batch = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
-            self._batch = batch.select(*TRANSITION_KEYS).clone()
-            self._columns = [(k, self._batch.get(k)) for k in TRANSITION_KEYS]
-            return self._batch
-        start = 0
-        for buf in self.buffers.values():
-            index, _ = buf.sampler.sample(buf.storage, buf.batch_size)
-            stored = storage_tensordict(buf)
-            stop = start + len(index)
-            for key, column in self._columns:
-                torch.index_select(stored.get(key), 0, index, out=column[start:stop])
-            start = stop
-        return self._batch
+    def sample(self, ready: torch.Tensor, generators: list[torch.Generator]) -> Transitions:
+        """A batch (K, batch) per agent: each ready agent draws, with its own generator,
+        uniformly with replacement from each memory; the others get row 0 (to be masked)."""
+        parts = []
+        for name in self.names:
+            index = torch.zeros(self.agents, self.per, dtype=torch.int64)
+            counts = self.count[name].tolist()
+            for k in ready.nonzero().flatten().tolist():
+                index[k] = torch.randint(counts[k], (self.per,), generator=generators[k])
+            agent = torch.arange(self.agents).unsqueeze(1)
+            parts.append({f: column[agent, index] for f, column in self.data[name].items()})
+        return Transitions(**{f: torch.cat([p[f] for p in parts], dim=1) for f in FIELDS})
 
     def __len__(self) -> int:
-        return sum(len(b) for b in self.buffers.values())
+        return int(sum(c.sum() for c in self.count.values()))
 
-    def state_dict(self) -> dict:
+    def state_dict(self, agent: int) -> dict:
+        """An agent's memories: the filled rows (as plain tensors), count and cursor."""
         out = {}
-        for name, buf in self.buffers.items():
-            n = len(buf)
-            data = buf.storage[:n].select(*TRANSITION_KEYS) if n else None
-            flat = {} if data is None else {k: v.clone() for k, v in data.flatten_keys(".").items()}
-            writer = buf.writer.state_dict()
-            out[name] = {"data": flat, "cursor": writer["_cursor"], "write_count": buf.write_count}
+        for name in self.names:
+            n = int(self.count[name][agent])
+            out[name] = {
+                "data": {f: column[agent, :n].clone() for f, column in self.data[name].items()},
+                "count": n,
+                "cursor": int(self.cursor[name][agent]),
+            }
         return out
 
-    def load_state_dict(self, state: dict) -> None:
-        for name, buf in self.buffers.items():
+    def load_state_dict(self, agent: int, state: dict) -> None:
+        for name in self.names:
             s = state[name]
-            if s["data"]:
-                data = TensorDict(s["data"]).unflatten_keys(".")
-                data.batch_size = data["action"].shape[:1]
-                buf.extend(data)
-            buf.writer.load_state_dict({"_cursor": s["cursor"], "_write_count": s["write_count"]})
+            for field, column in self.data[name].items():
+                column[agent].zero_()
+                column[agent, : s["count"]] = s["data"][field]
+            self.count[name][agent] = s["count"]
+            self.cursor[name][agent] = s["cursor"]

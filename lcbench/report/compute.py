@@ -1,7 +1,7 @@
 """Where the runs' time went: per experiment and stage, read from what the runs logged.
 
 A training run logs its own cost (`perf/seconds` of its training loop, and the shares of it
-spent updating the network, simulating, in the TorchRL collector, ...); a test run's cost is
+spent updating the network, simulating, acting and storing, ...); a test run's cost is
 its duration. The sums are CPU-bound single-core work: a sweep running J jobs in parallel takes
 about sum / J of wall time when the machine has J free cores.
 """

@@ -9,9 +9,9 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
-from lcbench.agents.envs import episode_seed
 from lcbench.agents.evaluate import run_episodes, summarize
 from lcbench.config import Config
+from lcbench.env.laps import episode_seed
 from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse

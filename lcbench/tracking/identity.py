@@ -34,6 +34,7 @@ PACKAGES = (
 )
 # Keys that change how a run is executed or recorded but not what it computes.
 NOT_HASHED = (
+    "seeds",  # how seeds are grouped into jobs: a run's results do not depend on it
     "tracking",
     "progress",
     "experiment_name",

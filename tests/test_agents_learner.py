@@ -1,0 +1,158 @@
+"""The K-agent DQN learner: TorchRL's DQN loss, the target copy, masking, and each agent's
+results independent of the others (bitwise)."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import DQNLoss
+
+from lcbench.agents.dqn import DQNLearner
+from lcbench.agents.network import make_actor
+from lcbench.agents.replay import Transitions
+from lcbench.config import AgentConfig
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # a run's thread count (threads=1): matmuls split alike for any K
+    yield
+    torch.set_num_threads(before)
+
+
+def stream(k: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+
+    def draw() -> Transitions:
+        return Transitions(
+            grid=torch.rand(k, 45, 3, generator=g) * 2 - 1,
+            ego=torch.rand(k, 3, generator=g),
+            action=torch.randint(0, 3, (k,), generator=g),
+            reward=torch.randn(k, generator=g),
+            next_grid=torch.rand(k, 45, 3, generator=g) * 2 - 1,
+            next_ego=torch.rand(k, 3, generator=g),
+            terminated=torch.rand(k, generator=g) < 0.1,
+        )
+
+    return draw
+
+
+def row(t: Transitions, k: int) -> Transitions:
+    return Transitions(**{f: getattr(t, f)[k : k + 1] for f in t.__dataclass_fields__})
+
+
+def test_the_loss_is_torchrls_dqn_loss_on_the_same_network_and_batch():
+    learner = DQNLearner(AgentConfig(memory_size=100), seeds=[3])
+    draw = stream(1)
+    for _ in range(40):
+        learner.store(draw(), [0])
+    state = learner.replay_rng[0].get_state()
+    batch = learner.memory.sample(learner.memory.ready(), learner.replay_rng)
+    stock = DQNLoss(make_actor(learner.online.to_net(0)), delay_value=True)
+    stock.make_value_estimator(gamma=0.9)
+    td = TensorDict(
+        {
+            "grid": batch.grid[0],
+            "ego": batch.ego[0],
+            "action": batch.action[0],
+            "next": {
+                "grid": batch.next_grid[0],
+                "ego": batch.next_ego[0],
+                "reward": batch.reward[0].unsqueeze(-1),
+                "done": batch.terminated[0].unsqueeze(-1),
+                "terminated": batch.terminated[0].unsqueeze(-1),
+            },
+        },
+        [16],
+    )
+    expected = stock(td)["loss"]
+    q = learner.online(batch.grid, batch.ego).gather(-1, batch.action.unsqueeze(-1))
+    with torch.no_grad():
+        next_q = learner.target(batch.next_grid, batch.next_ego).max(-1).values
+    y = batch.reward + 0.9 * (~batch.terminated) * next_q
+    torch.testing.assert_close((q.squeeze(-1) - y).square().mean(), expected)
+    learner.replay_rng[0].set_state(state)  # the learner's own update draws the same batch
+    first = learner.update([0])[0]
+    assert first == pytest.approx(float(expected), rel=1e-5)
+
+
+def test_updates_train_the_acting_network_and_copy_the_target_every_10():
+    learner = DQNLearner(AgentConfig(memory_size=100), seeds=[0])
+    draw = stream(1)
+    for _ in range(40):
+        learner.store(draw(), [0])
+    start = learner.online.flat.clone()
+    for _ in range(9):
+        learner.update([0])
+    assert not torch.equal(learner.online.flat, start)
+    assert torch.equal(learner.target.flat, start)
+    learner.update([0])  # the 10th update copies
+    assert torch.equal(learner.target.flat, learner.online.flat)
+    learner.update([0])
+    assert not torch.equal(learner.target.flat, learner.online.flat)
+    assert learner.updates == [11]
+
+
+def test_an_agent_left_out_of_a_step_is_untouched():
+    learner = DQNLearner(AgentConfig(memory_size=100), seeds=[0, 1, 2])
+    draw = stream(3)
+    for _ in range(40):
+        learner.store(draw(), [0, 1, 2])
+    learner.update([0, 1, 2])
+    before = {
+        "online": learner.online.flat[1].clone(),
+        "m": learner.adam.exp_avg[1].clone(),
+        "v": learner.adam.exp_avg_sq[1].clone(),
+    }
+    losses = learner.update([0, 2])
+    assert set(losses) == {0, 2} and learner.updates == [2, 1, 2]
+    assert torch.equal(learner.online.flat[1], before["online"])
+    assert torch.equal(learner.adam.exp_avg[1], before["m"])
+    assert torch.equal(learner.adam.exp_avg_sq[1], before["v"])
+
+
+def test_an_agent_does_not_depend_on_which_agents_share_its_process():
+    """Seed 5 alone and seed 5 beside seeds 4 and 6, fed the same transitions while the
+    others see other data and sit out different steps: the same losses and weights, bitwise."""
+    alone = DQNLearner(AgentConfig(memory_size=200), seeds=[5])
+    shared = DQNLearner(AgentConfig(memory_size=200), seeds=[4, 5, 6])
+    draw = stream(3, seed=1)
+    pattern = ([0, 1, 2], [1], [1, 2], [0, 1])
+    for step in range(80):
+        t = draw()
+        shared.store(t, [0, 1, 2])
+        alone.store(row(t, 1), [0])
+        a = alone.update([0])
+        b = shared.update(pattern[step % 4])
+        assert a.get(0) == b.get(1)
+        assert torch.equal(alone.online.flat[0], shared.online.flat[1])
+        assert torch.equal(alone.target.flat[0], shared.target.flat[1])
+    grid, ego = torch.rand(3, 45, 3), torch.rand(3, 3)
+    eps = [0.5, 0.5, 0.5]
+    assert alone.act(grid[1:2], ego[1:2], eps[:1]) == shared.act(grid, ego, eps)[1:2]
+
+
+def test_an_agents_checkpoint_continues_identically_in_another_slot():
+    original = DQNLearner(AgentConfig(memory_size=200), seeds=[7])
+    draw = stream(1, seed=2)
+    for _ in range(30):
+        original.store(draw(), [0])
+        original.update([0])
+    buffer = io.BytesIO()
+    torch.save(original.state_dict(0), buffer)
+    buffer.seek(0)
+    moved = DQNLearner(AgentConfig(memory_size=200), seeds=[1, 7])
+    moved.load_state_dict(1, torch.load(buffer, weights_only=True))
+    for _ in range(20):
+        t = draw()
+        original.store(t, [0])
+        moved.store(
+            Transitions(**{f: torch.cat([getattr(t, f)] * 2) for f in t.__dataclass_fields__}), [1]
+        )
+        assert original.update([0]).get(0) == moved.update([1]).get(1)
+    assert torch.equal(original.online.flat[0], moved.online.flat[1])
+    assert original.act(*(torch.rand(1, 45, 3), torch.rand(1, 3)), [0.3]) is not None

@@ -1,0 +1,95 @@
+"""The paper's Q-network: layer shapes, the unfolded convolutions against torch's, one forward
+for K agents, and the export of one agent's network to the TorchRL actor."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from lcbench.agents.network import (
+    LaneChangeQNet,
+    StackedQNet,
+    _RowWindows,
+    make_actor,
+    stacked_forward,
+)
+
+
+def plain_forward(net: LaneChangeQNet, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    """The network written with torch's own convolutions on the module's weights."""
+    h = net.conv(grid[:, None])  # Conv2d, ReLU, ..., Flatten
+    return net.head(torch.cat([h, ego], dim=-1))
+
+
+def test_network_has_the_paper_layer_shapes():
+    net = LaneChangeQNet()
+    convs = [m for m in net.conv if isinstance(m, torch.nn.Conv2d)]
+    assert [tuple(c.weight.shape) for c in convs] == [(64, 1, 4, 2), (64, 64, 4, 2), (3, 64, 1, 1)]
+    assert all(c.stride == (1, 1) and c.padding == (0, 0) for c in convs)
+    dense = [m for m in net.head if isinstance(m, torch.nn.Linear)]
+    assert [(d.in_features, d.out_features) for d in dense] == [(117 + 3, 256), (256, 64), (64, 3)]
+    x = torch.zeros(5, 1, 45, 3)
+    shapes = []
+    for layer in net.conv:
+        x = layer(x)
+        shapes.append(tuple(x.shape[1:]))
+    assert shapes[0] == (64, 42, 2) and shapes[2] == (64, 39, 1) and shapes[4] == (3, 39, 1)
+    assert shapes[-1] == (117,)
+    assert net(torch.zeros(5, 45, 3), torch.zeros(5, 3)).shape == (5, 3)
+
+
+@pytest.mark.parametrize("batch", [1, 16])
+def test_the_unfolded_network_equals_torch_convolutions_forward_and_backward(batch):
+    net = LaneChangeQNet()
+    grid, ego = torch.rand(batch, 45, 3) * 2 - 1, torch.rand(batch, 3)
+    ours, theirs = net(grid, ego), plain_forward(net, grid, ego)
+    torch.testing.assert_close(ours, theirs)
+    params = list(net.parameters())
+    for a, b in zip(
+        torch.autograd.grad(ours.square().sum(), params),
+        torch.autograd.grad(theirs.square().sum(), params),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b)
+
+
+def test_row_windows_and_their_backward_equal_autograds():
+    h = torch.randn(16, 42, 128, requires_grad=True)
+    grad = torch.randn(16, 39, 512)
+    plain = h.unfold(1, 4, 1).transpose(2, 3).reshape(16, 39, 512)  # window: 4 rows x 128
+    windows = _RowWindows.apply(h)
+    assert torch.equal(windows, plain)
+    (expected,) = torch.autograd.grad(plain, h, grad)
+    (got,) = torch.autograd.grad(windows, h, grad)
+    torch.testing.assert_close(got, expected)
+
+
+def test_k_networks_in_one_forward_are_each_agents_own():
+    torch.set_num_threads(1)
+    nets = [LaneChangeQNet() for _ in range(3)]
+    stacked = StackedQNet.from_nets(nets)
+    grid, ego = torch.rand(3, 8, 45, 3), torch.rand(3, 8, 3)
+    q = stacked(grid, ego)
+    for k, net in enumerate(nets):
+        assert torch.equal(q[k], net(grid[k], ego[k]))  # the same arithmetic, bitwise
+        exported = stacked.to_net(k)
+        pairs = zip(exported.state_dict().items(), net.state_dict().values(), strict=True)
+        for (name, a), b in pairs:
+            assert torch.equal(a, b), name
+
+
+def test_an_agent_loaded_into_the_stack_is_that_network():
+    stacked = StackedQNet.from_nets([LaneChangeQNet(), LaneChangeQNet()])
+    other = LaneChangeQNet()
+    stacked.load_net(1, other)
+    grid, ego = torch.rand(1, 4, 45, 3), torch.rand(1, 4, 3)
+    params = {name: p[1:2] for name, p in stacked.params.items()}
+    assert torch.equal(stacked_forward(params, grid, ego)[0], other(grid[0], ego[0]))
+
+
+def test_actor_is_greedy_over_q_values():
+    actor = make_actor()
+    td = actor(TensorDict(grid=torch.rand(4, 45, 3), ego=torch.rand(4, 3), batch_size=[4]))
+    assert torch.equal(td["action"], td["action_value"].argmax(-1))
+    assert td["action"].dtype == torch.int64

@@ -1,0 +1,176 @@
+"""Training on the real environment at toy scale: seeding, repeatability, K seeds in one job,
+checkpoint and resume, and the greedy policy of a checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from lcbench.agents.dqn import DQNLearner, train_dqn
+from lcbench.agents.evaluate import run_episodes
+from lcbench.agents.policies import BASELINES, greedy_policy
+from lcbench.config import Config
+from lcbench.env.laps import LoopedLaps, episode_seed
+from lcbench.names import EPISODE_METRICS
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # as a run sets it (threads=1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _cfg(episodes: int = 3, lap: float = 150.0, seed: int = 7) -> Config:
+    cfg = Config()
+    cfg.env.lap_length_m, cfg.env.traffic_core = lap, "fast"
+    cfg.agent.memory_size = 500
+    cfg.agent.epsilon.decay = 0.99
+    cfg.train.episodes, cfg.train.checkpoint_every = episodes, 1
+    cfg.seed = seed
+    return cfg
+
+
+def _roll(laps: LoopedLaps, episode: int, steps: int = 12):
+    obs, _ = laps.reset(0, episode)
+    out = [obs["grid"].copy()]
+    for t in range(steps):
+        (step,) = laps.step([t % 3])
+        out.append(step[0]["grid"].copy())
+    return np.stack(out)
+
+
+def test_reset_with_a_seed_fixes_the_traffic():
+    """highway-env has had seeding bugs: an episode must not depend on what ran before it."""
+    env_cfg = _cfg().env
+    laps = LoopedLaps(env_cfg, [3], "train")
+    first = _roll(laps, episode=5)
+    _roll(laps, episode=6)
+    again = _roll(laps, episode=5)
+    fresh = _roll(LoopedLaps(env_cfg, [3], "train"), episode=5)
+    other = _roll(laps, episode=7)
+    assert np.array_equal(first, again) and np.array_equal(first, fresh)
+    assert not np.array_equal(first, other)
+
+
+def test_episode_seeds_are_distinct_and_disjoint_between_stages():
+    train = {episode_seed(s, "train", e) for s in range(5) for e in range(200)}
+    test = {episode_seed(s, "test", e) for s in range(5) for e in range(200)}
+    assert len(train) == 1000 and len(test) == 1000
+    assert not train & test
+
+
+def _train(cfgs, resumes=None):
+    checkpoints: dict[int, list[dict]] = {}
+
+    def keep(agent, state, records):
+        buffer = io.BytesIO()
+        torch.save(state, buffer)  # the real round trip: weights_only load
+        buffer.seek(0)
+        checkpoints.setdefault(agent, []).append(torch.load(buffer, weights_only=True))
+
+    learner, records, timings = train_dqn(cfgs, keep, resumes, progress=False)
+    return learner, records, checkpoints, timings
+
+
+def test_same_config_and_seed_give_identical_episodes_and_resume_matches():
+    cfg = _cfg(episodes=3)
+    learner, (records,), checkpoints, (timing,) = _train([cfg])
+    assert [r["episode"] for r in records] == [0, 1, 2]
+    assert learner.updates[0] > 0
+    assert timing["decisions"] == sum(r["decisions"] for r in records)
+    assert set(timing) >= {"decisions_per_s", "update_ms", "share_simulation", "share_update"}
+    assert all(set(EPISODE_METRICS["train"]) <= set(r) for r in records)
+    _, (again,), _, _ = _train([cfg])
+    assert again == records
+    # resume from the checkpoint after episode 1: episode 2 comes out exactly the same
+    _, (resumed,), _, _ = _train([cfg], resumes=[checkpoints[0][0]])
+    assert resumed == records
+
+
+def test_a_seed_trained_beside_others_gives_what_it_gives_alone():
+    """K = 1 vs K = 3 on a short run: per-episode records and final weights bitwise equal, also
+    when the seed resumes from a checkpoint while its neighbours start fresh."""
+    alone, (records,), checkpoints, _ = _train([_cfg(seed=5)])
+    cfgs = [_cfg(seed=s) for s in (4, 5, 6)]
+    shared, together, _, timings = _train(cfgs)
+    assert together[1] == records
+    assert torch.equal(shared.online.flat[1], alone.online.flat[0])
+    assert torch.equal(shared.target.flat[1], alone.target.flat[0])
+    assert together[0] != records and together[2] != records  # they did their own laps
+    assert [t["agents"] for t in timings] == [3, 3, 3]
+    resumed, again, _, _ = _train(cfgs, resumes=[None, checkpoints[0][0], None])
+    assert again[1] == records and again[0] == together[0]
+    assert torch.equal(resumed.online.flat[1], alone.online.flat[0])
+
+
+def test_reloaded_checkpoint_picks_the_same_greedy_actions():
+    learner, _, checkpoints, _ = _train([_cfg(episodes=2)])
+    final = checkpoints[0][-1]
+    obs = [
+        {
+            "grid": np.random.default_rng(i).uniform(-0.5, 1, (45, 3)).astype(np.float32),
+            "ego": np.array([0.9, 1.0, float(i % 2)], dtype=np.float32),
+        }
+        for i in range(32)
+    ]
+    grid = torch.stack([torch.as_tensor(o["grid"]) for o in obs])
+    ego = torch.stack([torch.as_tensor(o["ego"]) for o in obs])
+    with torch.no_grad():
+        q = learner.online(grid.unsqueeze(0), ego.unsqueeze(0))[0]
+    expected = q.argmax(-1).tolist()
+    policy = greedy_policy(final["q_network"])
+    assert [policy(o) for o in obs] == expected
+    reloaded = DQNLearner(_cfg().agent, [7])
+    reloaded.load_state_dict(0, final["agent"])
+    assert torch.equal(reloaded.online.flat, learner.online.flat)
+    assert reloaded.updates == learner.updates and len(reloaded.memory) == len(learner.memory)
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baselines_drive_a_lap(name):
+    cfg = _cfg(lap=400.0)
+    cfg.env.rules.enabled = name == "rules_only"
+    laps = LoopedLaps(cfg.env, [0], "test")
+    policy = BASELINES[name](laps.envs[0])
+    obs, info = laps.reset(0, 0)
+    actions, done = [], False
+    while not done:
+        actions.append(policy(obs))
+        ((obs, _, terminated, truncated, info),) = laps.step([actions[-1]])
+        done = terminated or truncated
+    assert info["distance_m"] >= 400.0
+    if name == "keep_lane":
+        assert set(actions) == {0} and info["episode_lane_changes"] == 0
+    else:  # they only ask for lanes that exist: every request is executed or vetoed
+        requests = sum(a != 0 for a in actions)
+        assert info["episode_lane_changes"] == requests - info["episode_rule_vetoes"]
+
+
+def test_test_episodes_carry_every_metric_the_report_reads():
+    records = run_episodes(_cfg().env, BASELINES["keep_lane"], 0, 2, progress=False)
+    assert [r["episode"] for r in records] == [0, 1]
+    assert all(set(EPISODE_METRICS["test"]) <= set(r) for r in records)
+
+
+def test_one_uniform_buffer_trains_too():
+    cfg = _cfg(episodes=2)
+    cfg.agent.two_memories = False
+    learner, (records,), _, _ = _train([cfg])
+    assert learner.memory.names == ("all",)
+    assert len(learner.memory) == sum(r["decisions"] for r in records)
+    assert learner.updates[0] == sum(r["decisions"] for r in records) - 15  # from the 16th
+
+
+def test_configs_of_a_job_differ_in_their_seed_only():
+    from lcbench.config import per_seed
+
+    cfg = dataclasses.replace(_cfg(), seeds=[3, 1, 8])
+    runs = per_seed(cfg)
+    assert [c.seed for c in runs] == [3, 1, 8] and all(c.seeds == [] for c in runs)
+    assert per_seed(_cfg(seed=4))[0].seed == 4
