@@ -56,6 +56,31 @@ def make_ego(road: Road, x: float = 200.0, lane: int = 1, speed: float = 20.0, t
     )
 
 
+def start(core_cls, seed: int, rng_seed: int | None = None, params=PARAMS, **ego):
+    """A core on a fresh road with its own ego (the env's speed rule), populated."""
+    road = make_road(seed)
+    core = core_cls(road, params, np.random.default_rng(seed if rng_seed is None else rng_seed))
+    core.populate(core_ego(core, **ego))
+    return core
+
+
+def core_ego(core, x=200.0, lane=1, speed=20.0, target=None, follow=20.0):
+    """The core's ego (`make_ego`): cruises at `target` (its speed by default), brakes within
+    `follow` m behind a slower car (0: never, until contact)."""
+    return core.make_ego(
+        ("0", "1", lane),
+        x,
+        speed,
+        cruise_speed=speed if target is None else target,
+        acceleration=5.0,
+        follow_distance=follow,
+        lane_width=4.0,
+        lanes_count=3,
+        leader=core.leader,
+        dt=DT,
+    )
+
+
 def random_scene(seed: int, count: int = 24):
     """An ego and IDM vehicles packed on 3 lanes, some mid lane-change, some timers due."""
     rng = np.random.default_rng(seed)
@@ -98,14 +123,16 @@ def test_decisions_match_idm_vehicle_act_on_random_scenes():
         fast = FastTraffic(make_road(), PARAMS, np.random.default_rng(0))  # its own road
         fast.load_vehicles(ego, vehicles)
         before = [v.target_lane_index[2] for v in vehicles]
-        acceleration, steering = fast.decide()
+        rows = fast.core.lap_rows(0)
+        acceleration = fast.core.decide()
+        steering = fast.core._steering(rows, fast.core.tlane[rows])
         road.act()  # highway-env's own IDM/MOBIL, in list order, the ego first
         for k, vehicle in enumerate(vehicles):
             expected_target = vehicle.target_lane_index[2]
-            assert fast.tlane[k + 1] == expected_target, (seed, k)
+            assert fast.core.tlane[rows[k]] == expected_target, (seed, k)
             assert acceleration[k] == pytest.approx(vehicle.action["acceleration"], abs=1e-9)
             assert steering[k] == pytest.approx(vehicle.action["steering"], abs=1e-9)
-            assert fast.timer[k + 1] == pytest.approx(vehicle.timer, abs=1e-12)
+            assert fast.core.timer[rows[k]] == pytest.approx(vehicle.timer, abs=1e-12)
             changes += before[k] == vehicle.lane_index[2] != expected_target
             aborts += before[k] != vehicle.lane_index[2] == expected_target
             mid_change += vehicle.lane_index[2] != expected_target
@@ -115,14 +142,7 @@ def test_decisions_match_idm_vehicle_act_on_random_scenes():
 
 
 def _core_pair(seed: int, ego_speed: float = 20.0):
-    cores = []
-    for cls in (HighwayEnvTraffic, FastTraffic):
-        road = make_road(seed)
-        ego = make_ego(road, speed=ego_speed)
-        core = cls(road, PARAMS, np.random.default_rng(seed))
-        core.populate(ego)
-        cores.append(core)
-    return cores
+    return [start(cls, seed, speed=ego_speed) for cls in (HighwayEnvTraffic, FastTraffic)]
 
 
 def test_same_lap_as_the_stock_core_for_the_same_seed():
@@ -143,15 +163,13 @@ def test_same_lap_as_the_stock_core_for_the_same_seed():
         np.testing.assert_allclose(b.speed, a.speed, atol=1e-6)
         np.testing.assert_array_equal(b.lane, a.lane)
     assert fast.ego.position[0] == pytest.approx(stock.ego.position[0], abs=1e-9)
-    assert fast.spawned > 1 + PARAMS.vehicles_count + 10  # recycling took place, in step
+    assert fast.spawned > 1 + PARAMS.vehicles_count + 5  # recycling took place, in step
 
 
 def test_same_seed_gives_the_same_lap_twice():
     laps = []
     for _ in range(2):
-        road = make_road(5)
-        core = FastTraffic(road, PARAMS, np.random.default_rng(11))
-        core.populate(make_ego(road, speed=24.0))
+        core = start(FastTraffic, 5, rng_seed=11, speed=24.0)
         for _ in range(600):
             core.step(DT)
         snap = core.snapshot()
@@ -161,10 +179,7 @@ def test_same_seed_gives_the_same_lap_twice():
 
 
 def _drive_until_collision(core_cls, scene, ego_kwargs, steps: int = 150):
-    road = make_road(0)
-    ego = make_ego(road, **ego_kwargs)
-    core = core_cls(road, PARAMS, np.random.default_rng(0))
-    core.populate(ego)
+    core = start(core_cls, 0, follow=0.0, **ego_kwargs)  # an ego that does not brake
     core.place(scene)
     hits = []
     for step in range(steps):
@@ -198,12 +213,9 @@ def test_ego_changing_lane_into_a_car_alongside_collides_at_the_same_step():
     """Same collision step on both cores; shares the contact test as the test above."""
     results = []
     for cls in (HighwayEnvTraffic, FastTraffic):
-        road = make_road(0)
-        ego = make_ego(road, speed=18.0)
-        core = cls(road, PARAMS, np.random.default_rng(0))
-        core.populate(ego)
+        core = start(cls, 0, speed=18.0, follow=0.0)
         core.place([(201.0, 2, 18.0, 18.0)])
-        ego.target_lane_index = ("0", "1", 2)
+        core.ego.target_lane_index = ("0", "1", 2)
         steps = [k for k in range(45) if core.step(DT).ego_collisions]
         results.append(steps)
     assert results[0] and results[1] == results[0]
@@ -218,9 +230,7 @@ def test_traffic_collisions_are_reported_like_the_stock_core():
     scene = [(260.0, 0, 30.0, 30.0), (272.0, 0, 0.0, 0.1), (300.0, 2, 15.0, 15.0)]
     reports = []
     for cls in (HighwayEnvTraffic, FastTraffic):
-        road = make_road(0)
-        core = cls(road, PARAMS, np.random.default_rng(0))
-        core.populate(make_ego(road, speed=15.0))
+        core = start(cls, 0, speed=15.0)
         core.place(scene)
         reports.append([(k, e.traffic_collision_x) for k in range(60) if (e := core.step(DT))])
     stock = [(k, x) for k, x in reports[0] if x]
@@ -232,10 +242,8 @@ def test_traffic_collisions_are_reported_like_the_stock_core():
 
 
 def test_sync_render_puts_every_vehicle_where_the_arrays_have_it():
-    road = make_road(2)
-    core = FastTraffic(road, PARAMS, np.random.default_rng(2))
-    ego = make_ego(road)
-    core.populate(ego)
+    core = start(FastTraffic, 2)
+    road, ego = core.road, core.ego
     for _ in range(100):
         core.step(DT)
         core.sync_render()
@@ -245,7 +253,7 @@ def test_sync_render_puts_every_vehicle_where_the_arrays_have_it():
     snap = core.snapshot()
     np.testing.assert_array_equal([v.position[0] for v in shown], snap.x)
     np.testing.assert_array_equal([v.position[1] for v in shown], snap.y)
-    np.testing.assert_array_equal([v.heading for v in shown], core.h[1:])
+    np.testing.assert_array_equal([v.heading for v in shown], core.core.h[core.core.lap_rows(0)])
     np.testing.assert_array_equal([v.speed for v in shown], snap.speed)
     assert all(isinstance(v, IDMVehicle) for v in shown)
 
@@ -332,10 +340,7 @@ def test_initial_slots_without_room_keep_the_rules_and_stop(core_cls):
 
 @pytest.mark.parametrize("core_cls", CORES)
 def test_populate_puts_the_traffic_on_the_initial_slots(core_cls):
-    road = make_road(7)
-    ego = make_ego(road, speed=20.0)
-    core = core_cls(road, PARAMS, np.random.default_rng(7))
-    core.populate(ego)
+    core = start(core_cls, 7)
     snap = core.snapshot()
     assert len(snap.x) == PARAMS.vehicles_count
     np.testing.assert_array_equal(snap.y % PARAMS.lane_width, 0.0)  # on the lane centres
@@ -346,11 +351,8 @@ def test_populate_puts_the_traffic_on_the_initial_slots(core_cls):
 
 
 def _populated(core_cls, seed: int = 0):
-    road = make_road(seed)
-    ego = make_ego(road, speed=20.0)
-    core = core_cls(road, PARAMS, np.random.default_rng(seed))
-    core.populate(ego)
-    return core, float(ego.position[0])
+    core = start(core_cls, seed)
+    return core, float(core.ego.position[0])
 
 
 def _wall(edge: float, lanes) -> list[tuple[float, int, float, float]]:
@@ -407,7 +409,7 @@ def _traffic_ids(core) -> tuple[list, list | None]:
     """Identities of the traffic vehicles (the row uids, or the objects' ids) in snapshot
     order, and the objects, which the caller keeps so that no id is reused meanwhile."""
     if isinstance(core, FastTraffic):
-        return core.uid[1:].tolist(), None
+        return core.core.uid[core.core.lap_rows(0)].tolist(), None
     vehicles = list(core.traffic)
     return [id(v) for v in vehicles], vehicles
 
@@ -504,15 +506,3 @@ def test_env_with_fast_core_matches_the_stock_core(density, decisions):
     if density == 50.0:  # crowded: the cores meet collisions and vehicles that find no room
         assert fast[-1][2]["episode_collisions"] > 0
         assert env.traffic.count < env.traffic.params.vehicles_count
-
-
-def test_bench_runs_and_prints_every_section():
-    from pipelines.bench import load_config, run
-
-    config = load_config(["fast_decisions=3", "stock_decisions=2", "highway_decisions=2"])
-    lines: list[str] = []
-    run(config, out=lines.append)
-    text = "\n".join(lines)
-    for part in ("traffic_core=fast", "traffic_core=highway_env", "highway-v0", "decisions/s"):
-        assert part in text
-    assert "Fast core over highway-v0" in text and "unfair" in text

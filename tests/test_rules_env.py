@@ -363,7 +363,7 @@ def test_traffic_stays_in_the_window_with_desired_speeds_in_range(core):
         x = env.traffic.snapshot().x - env.vehicle.position[0]
         assert np.all((x >= -150.0) & (x <= 350.0))
     if core == "fast":
-        desired = env.traffic.tv[1:]
+        desired = env.traffic.core.tv[env.traffic.core.lap_rows(0)]
     else:
         desired = np.array([v.target_speed for v in env.traffic.traffic])
     assert np.all((desired >= 13.0) & (desired <= 21.0))

@@ -1,9 +1,24 @@
-"""The ego vehicle: highway-env's lane-change lateral control plus the paper's speed rule."""
+"""The ego vehicle: highway-env's lane-change lateral control plus lcbench's speed rule.
+
+The speed rule (`speed_command`): speed up at a fixed rate towards the target speed, never above
+it; slow down at the same rate while the nearest car ahead, in the ego's lane or in the lane it
+is changing into, is within the follow distance bumper to bumper and slower than the ego, or
+closer than half that distance whatever its speed. It never holds a speed (it is always
+accelerating or braking, clipped at the target and at 0) and acts at once, without the
+published code's planning lag. This is lcbench's rule, not the published code's, whose rule
+(docs/paper.md) looks at the target lane only, centre to centre, holds the speed behind a
+faster car and acts through a 1 s planned path.
+
+`speed_command` is written with numpy operations, so the stock core's `EgoVehicle` (one
+highway-env vehicle) and the fast core's ego rows (arrays, `lcbench.env.fast_traffic`) compute
+it alike.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
@@ -15,13 +30,17 @@ MPH = 0.44704
 LeaderFn = Callable[[float, int], "tuple[float, float] | None"]
 
 
-class EgoVehicle(ControlledVehicle):
-    """Keeps its lane or follows a commanded lane change; its speed is rule-based.
+def speed_command(speed, gap, lead_speed, cruise, accel, follow, dt):
+    """The rule's acceleration; `gap` is bumper to bumper to the car ahead (inf: none)."""
+    slow_down = (gap < follow) & ((lead_speed < speed) | (gap < 0.5 * follow))
+    command = np.where(slow_down, -accel, accel)
+    upper = (cruise - speed) / dt
+    lower = -speed / dt
+    return np.minimum(np.maximum(command, lower), upper)
 
-    The longitudinal rule is the original code's: speed up at a fixed rate to the target speed,
-    and slow down at the same rate while a slower car is within the follow distance ahead in
-    the ego's lane (or in the lane it is changing into). The speed never exceeds the target.
-    """
+
+class EgoVehicle(ControlledVehicle):
+    """Keeps its lane or follows a commanded lane change; its speed follows `speed_command`."""
 
     def __init__(
         self,
@@ -57,34 +76,32 @@ class EgoVehicle(ControlledVehicle):
         """The lane band that holds the ego's centre (0 = leftmost)."""
         return lane_band(self.position[1], self.lane_width, self.lanes_count)
 
-    def gap_ahead(self) -> tuple[float, float] | None:
-        """Bumper-to-bumper gap and speed of the nearest car ahead in the ego's lanes."""
+    def gap_ahead(self) -> tuple[float, float]:
+        """Bumper-to-bumper gap and speed of the nearest car ahead in the ego's lanes (the lower
+        lane on a tie); (inf, inf) when there is none."""
         x = float(self.position[0])
-        lanes = {self.band(), self.target_lane_index[2]}
         best = None
-        for lane in lanes:
+        for lane in sorted({self.band(), self.target_lane_index[2]}):
             found = self.leader(x, lane)
             if found is not None and (best is None or found[0] < best[0]):
                 best = found
         if best is None:
-            return None
+            return float("inf"), float("inf")
         return best[0] - self.LENGTH, best[1]
 
     def longitudinal_command(self) -> float:
-        ahead = self.gap_ahead()
-        slow_down = False
-        if ahead is not None:
-            gap, lead_speed = ahead
-            slow_down = gap < self.follow_distance and (
-                lead_speed < self.speed or gap < 0.5 * self.follow_distance
+        gap, lead_speed = self.gap_ahead()
+        return float(
+            speed_command(
+                self.speed,
+                gap,
+                lead_speed,
+                self.cruise_speed,
+                self.accel_rate,
+                self.follow_distance,
+                self.dt,
             )
-        if slow_down:
-            command = -self.accel_rate
-        else:
-            command = self.accel_rate
-        upper = (self.cruise_speed - self.speed) / self.dt
-        lower = -self.speed / self.dt
-        return min(max(command, lower), upper)
+        )
 
     def act(self, action=None) -> None:
         steering = self.steering_control(self.target_lane_index)

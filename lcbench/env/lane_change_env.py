@@ -23,9 +23,9 @@ from highway_env.road.road import Road, RoadNetwork
 
 from lcbench.env import observation as obs_grid
 from lcbench.env.config import EnvConfig, check_env_config, vehicles_count
-from lcbench.env.ego import MPH, EgoVehicle
+from lcbench.env.ego import MPH
 from lcbench.env.reward import DecisionOutcome, reward_params, reward_terms
-from lcbench.env.traffic import HighwayEnvTraffic, TrafficCore, TrafficParams
+from lcbench.env.traffic import HighwayEnvTraffic, StepEvents, TrafficCore, TrafficParams
 from lcbench.errors import ConfigError
 from lcbench.safety import RuleFilter
 
@@ -91,6 +91,19 @@ class LaneRequest:
         return self.requested and not self.illegal and not self.vetoed
 
 
+@dataclass
+class _Period:
+    """A decision period being driven."""
+
+    target_y: float
+    start_x: float
+    min_steps: int
+    max_steps: int
+    steps: int = 0
+    collisions: int = 0
+    chain: int = 0
+
+
 class PaperGrid:
     """highway-env's observation-type role for the paper's grid: `space()` and `observe()`.
 
@@ -127,6 +140,7 @@ class LaneChangeEnv(AbstractEnv):
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None):
         self.frame_callback: Callable[[], None] | None = None
+        self._shared = None
         super().__init__(config, render_mode)
 
     @classmethod
@@ -180,13 +194,12 @@ class LaneChangeEnv(AbstractEnv):
             speed_range=tuple(p.traffic_speed_range),
         )
         traffic_rng = np.random.default_rng(self.np_random.integers(2**63))
-        self.traffic = traffic_core_class(p.traffic_core)(self.road, traffic, traffic_rng)
+        self.traffic = self._make_traffic(self.road, traffic, traffic_rng)
         lane_index = ("0", "1", p.lanes_count // 2)
-        self.vehicle = EgoVehicle(
-            self.road,
-            self.road.network.get_lane(lane_index).position(EGO_START_X, 0.0),
-            speed=p.ego_initial_speed,
-            target_lane_index=lane_index,
+        self.vehicle = self.traffic.make_ego(
+            lane_index,
+            EGO_START_X,
+            p.ego_initial_speed,
             cruise_speed=p.ego_target_speed_mph * MPH,
             acceleration=p.ego_acceleration,
             follow_distance=p.ego_follow_distance_m,
@@ -203,6 +216,20 @@ class LaneChangeEnv(AbstractEnv):
         self.outcome = DecisionOutcome(speed_mph=self.vehicle.speed / MPH)
         self.reward_terms = dict.fromkeys(reward_terms(self.reward_params, self.outcome), 0.0)
         self.period_s = 0.0
+
+    def _make_traffic(self, road: Road, params: TrafficParams, rng) -> TrafficCore:
+        """The configured traffic core, or a lap of the shared fast core the env is attached
+        to (`attach`, by `lcbench.env.laps.FastLapsEnv`)."""
+        if self._shared is not None:
+            from lcbench.env.fast_traffic import FastTraffic
+
+            core, lap = self._shared
+            return FastTraffic(road, params, rng, core=core, lap=lap)
+        return traffic_core_class(self.params.traffic_core)(road, params, rng)
+
+    def attach(self, core, lap: int) -> None:
+        """Simulate this env's laps as lap `lap` of a fast core shared with other envs."""
+        self._shared = (core, lap)
 
     def _road_network(self, speed_limit: float) -> RoadNetwork:
         p = self.params
@@ -231,6 +258,10 @@ class LaneChangeEnv(AbstractEnv):
     def step(self, action):
         """highway-env's step, with a decision period of variable length."""
         self._simulate(action)
+        return self._finish_step(action)
+
+    def _finish_step(self, action):
+        """After the period: observe, reward, terminated, truncated, info."""
         obs = self.observation_type.observe()
         self.reward_terms = self._rewards(action)
         reward = float(sum(self.reward_terms.values()))
@@ -263,13 +294,57 @@ class LaneChangeEnv(AbstractEnv):
 
     def _simulate(self, action=None) -> None:
         """Act, then drive the decision period; keeps what happened as `self.outcome`."""
+        self._begin_period(action)
+        while not self._after_sim_step(self.traffic.step(self.dt)):
+            pass
+        self._end_period()
+
+    def _begin_period(self, action) -> None:
+        """Act on the decision and note where the period starts (a period's first part)."""
         self.request = request = self._act(action)
         lane = request.target if request.executed else self.vehicle.band()
-        collisions, chain, self.period_s, period_m = self._drive_period(lane)
+        min_steps = max(1, round(self.params.decision_min_interval_s / self.dt))
+        self._period = _Period(
+            target_y=lane * self.params.lane_width,
+            start_x=float(self.vehicle.position[0]),
+            min_steps=min_steps,
+            max_steps=max(min_steps, round(self.params.max_decision_period_s / self.dt)),
+        )
+
+    def _after_sim_step(self, events: StepEvents) -> bool:
+        """Count one simulation step's collisions; True once the period is over: the ego is
+        settled in its lane and the period long enough, or it hit its cap, the lap ended, or
+        a collision ends the episode."""
+        p, period, ego = self.params, self._period, self.vehicle
+        period.steps += 1
+        self.time += self.dt
+        period.collisions += events.ego_collisions
+        if events.traffic_collision_x:
+            period.chain += chain_collisions(
+                events.traffic_collision_x,
+                float(ego.position[0]),
+                self.time - self.last_change_time,
+                tuple(p.chain_zone_m),
+                p.chain_window_s,
+            )
+        if self.frame_callback is not None:
+            self.frame_callback()
+        if period.collisions and p.collision_terminates:
+            return True
+        if self.distance >= p.lap_length_m:
+            return True
+        settled = abs(ego.position[1] - period.target_y) < p.settle_offset_m
+        return (period.steps >= period.min_steps and settled) or period.steps >= period.max_steps
+
+    def _end_period(self) -> None:
+        """The period's outcome and the episode's running totals."""
+        request, period = self.request, self._period
+        self.period_s = period.steps * self.dt
+        period_m = float(self.vehicle.position[0]) - period.start_x
         self.outcome = DecisionOutcome(
             speed_mph=period_m / max(self.period_s, 1e-9) / MPH,
-            collisions=collisions,
-            chain_collisions=chain,
+            collisions=period.collisions,
+            chain_collisions=period.chain,
             illegal=request.illegal,
             invalid=request.invalid,
             requested=request.requested,
@@ -279,8 +354,8 @@ class LaneChangeEnv(AbstractEnv):
         for key, value in (
             ("decisions", 1),
             ("lane_changes", int(request.executed)),
-            ("collisions", collisions),
-            ("chain_collisions", chain),
+            ("collisions", period.collisions),
+            ("chain_collisions", period.chain),
             ("rule_vetoes", int(request.vetoed)),
         ):
             self.totals[key] += value
@@ -303,41 +378,6 @@ class LaneChangeEnv(AbstractEnv):
     def change_is_safe(self, target_lane: int) -> bool:
         """May the ego change into target_lane? Always, unless the rule filter is on."""
         return not self.params.rules.enabled or self.rule_filter_allows(target_lane)
-
-    def _drive_period(self, target_lane: int) -> tuple[int, int, float, float]:
-        """Simulate until the ego is settled in target_lane and the period is long enough;
-        (ego collisions, chain collisions, seconds, metres travelled)."""
-        p = self.params
-        ego = self.vehicle
-        min_steps = max(1, round(p.decision_min_interval_s / self.dt))
-        max_steps = max(min_steps, round(p.max_decision_period_s / self.dt))
-        target_y = target_lane * p.lane_width
-        zone = tuple(p.chain_zone_m)
-        start_x = float(ego.position[0])
-        collisions = chain = steps = 0
-        while True:
-            events = self.traffic.step(self.dt)
-            steps += 1
-            self.time += self.dt
-            collisions += events.ego_collisions
-            if events.traffic_collision_x:
-                chain += chain_collisions(
-                    events.traffic_collision_x,
-                    float(ego.position[0]),
-                    self.time - self.last_change_time,
-                    zone,
-                    p.chain_window_s,
-                )
-            if self.frame_callback is not None:
-                self.frame_callback()
-            if collisions and p.collision_terminates:
-                break
-            if self.distance >= p.lap_length_m:
-                break
-            settled = abs(ego.position[1] - target_y) < p.settle_offset_m
-            if (steps >= min_steps and settled) or steps >= max_steps:
-                break
-        return collisions, chain, steps * self.dt, float(ego.position[0]) - start_x
 
     def _rewards(self, action) -> dict[str, float]:
         """The reward of the period just driven, split into named terms that sum to it."""

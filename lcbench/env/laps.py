@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import gymnasium as gym
+import numpy as np
 
 from lcbench.env.config import EnvConfig
 
@@ -56,6 +57,45 @@ class LoopedLaps:
             env.close()
 
 
-def make_laps(env_cfg: EnvConfig, seeds: Sequence[int], stage: str):
-    """The fastest `Laps` for this config: the fast core's joint laps, else looped envs."""
+class FastLapsEnv(LoopedLaps):
+    """K `LaneChangeEnv`s whose traffic is one `FastLaps` core: each env decides for its lap
+    (act, reward, info), and every simulation step moves all laps still in their decision
+    period in the same numpy calls. Needs `traffic_core: fast`."""
+
+    def __init__(self, env_cfg: EnvConfig, seeds: Sequence[int], stage: str) -> None:
+        from highway_env.road.road import Road
+
+        from lcbench.env.ego import MPH
+        from lcbench.env.fast_traffic import FastLaps
+
+        super().__init__(env_cfg, seeds, stage)
+        first = self.envs[0]
+        road = Road(network=first._road_network(env_cfg.speed_limit_mph * MPH))
+        self.core = FastLaps(len(self.envs), road)
+        for lap, env in enumerate(self.envs):
+            env.attach(self.core, lap)
+        self.dt = 1.0 / env_cfg.simulation_frequency
+
+    def step(self, actions: Sequence[int | None]) -> list[Step | None]:
+        playing = [k for k, a in enumerate(actions) if a is not None]
+        for k in playing:
+            self.envs[k]._begin_period(actions[k])
+        running = np.zeros(len(self.envs), dtype=bool)
+        running[playing] = True
+        while running.any():
+            events = self.core.step(running, self.dt)
+            for k in np.flatnonzero(running).tolist():
+                if self.envs[k]._after_sim_step(events[k]):
+                    running[k] = False
+        results: list[Step | None] = [None] * len(self.envs)
+        for k in playing:
+            self.envs[k]._end_period()
+            results[k] = self.envs[k]._finish_step(actions[k])
+        return results
+
+
+def make_laps(env_cfg: EnvConfig, seeds: Sequence[int], stage: str) -> LoopedLaps:
+    """The fastest laps for this config: one fast core for all laps, else looped envs."""
+    if env_cfg.traffic_core == "fast":
+        return FastLapsEnv(env_cfg, seeds, stage)
     return LoopedLaps(env_cfg, seeds, stage)

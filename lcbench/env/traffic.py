@@ -93,6 +93,13 @@ class TrafficCore(ABC):
     def leader(self, x: float, lane: int) -> tuple[float, float] | None:
         """Centre-to-centre distance and speed of the nearest traffic vehicle ahead of x in lane."""
 
+    def make_ego(self, lane_index, x: float, speed: float, **rule):
+        """The ego at x in its lane (`EgoVehicle`'s speed-rule keywords in `rule`)."""
+        from lcbench.env.ego import EgoVehicle
+
+        position = self.road.network.get_lane(lane_index).position(x, 0.0)
+        return EgoVehicle(self.road, position, speed=speed, target_lane_index=lane_index, **rule)
+
     def follower(self, x: float, lane: int) -> tuple[float, float] | None:
         """Centre-to-centre distance and speed of the nearest traffic vehicle behind x in lane."""
         snap = self.snapshot()
