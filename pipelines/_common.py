@@ -44,6 +44,7 @@ def _conf_dir() -> Path:
 CONF_DIR = _conf_dir()
 log = logging.getLogger("lcbench")
 EXIT_BAD_INPUT = 2
+EXIT_RUN_FAILED = 1
 STATUS_FILE = ".lcbench_status.json"  # in each sweep job's output dir, read by sweep_summary
 
 
@@ -60,6 +61,10 @@ def quiet_dependencies() -> None:
 
 class BadInput(Exception):
     """A user error, reported as one line."""
+
+
+class RunFailed(Exception):
+    """A run of the job failed (its run is marked FAILED); one line, exit status 1."""
 
 
 def one_line(exc: BaseException) -> str:
@@ -124,10 +129,13 @@ def precheck(
         GlobalHydra.instance().clear()
 
 
-def fail(exc: BaseException) -> None:
+def _prog() -> str:
     prog = Path(sys.argv[0]).stem
-    prog = prog if prog.startswith("lcbench") else f"lcbench-{prog}"
-    print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+    return prog if prog.startswith("lcbench") else f"lcbench-{prog}"
+
+
+def fail(exc: BaseException) -> None:
+    print(f"{_prog()}: error: {one_line(exc)}", file=sys.stderr)
     sys.exit(EXIT_BAD_INPUT)
 
 
@@ -148,6 +156,13 @@ def run_job(task: Callable[[Config, dict], object], cfg: DictConfig) -> object:
             log.error("%s: %s", kind, message)
             raise BadInput(f"{kind}: {message}") from None
         fail(BadInput(message))
+    except RunFailed as exc:
+        log.error("run failed: %s", exc)
+        multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+        if multirun:
+            raise
+        print(f"{_prog()}: failed: {exc}", file=sys.stderr)
+        sys.exit(EXIT_RUN_FAILED)
 
 
 def open_store(cfg: Config):
@@ -194,7 +209,8 @@ class PrepareTracking(Callback):
         }
         if job_return.status == JobStatus.FAILED:
             exc = failed_job_exception(job_return)
-            record["error"] = one_line(exc) if isinstance(exc, BadInput) else repr(exc)[:400]
+            known = isinstance(exc, (BadInput, RunFailed))
+            record["error"] = one_line(exc) if known else repr(exc)[:400]
         output_dir.mkdir(parents=True, exist_ok=True)
         (output_dir / STATUS_FILE).write_text(json.dumps(record) + "\n")
 

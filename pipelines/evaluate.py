@@ -15,7 +15,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from lcbench.config import Config
+from lcbench.config import Config, per_seed
 from lcbench.names import LEARNING_METHODS
 from lcbench.stages import evaluate_stage, find_finished_train_run
 from lcbench.tracking import run_labels
@@ -25,22 +25,30 @@ log = logging.getLogger("lcbench")
 
 
 def evaluate(cfg: Config, choices: dict) -> dict:
+    """The test stage for each of the job's seeds, on the train run found by its hash."""
     client, experiment_id, uri = open_store(cfg)
-    train_run_id = cfg.test.train_run_id
-    if train_run_id is None and cfg.method.name in LEARNING_METHODS:
-        run = find_finished_train_run(client, experiment_id, cfg)
-        if run is None:
-            raise BadInput(
-                f"no finished train run of method={cfg.method.name} seed={cfg.seed}"
-                f" with this config in {uri}; run pipelines.train first or set test.train_run_id"
-            )
-        train_run_id = run.info.run_id
-    labels = run_labels(cfg, env_name=choices.get("env") or "custom")
-    test = evaluate_stage(
-        cfg, client, experiment_id, labels, train_run_id=train_run_id, progress=cfg.progress
-    )
-    log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
-    return {"tracking_uri": uri, "test": {"run_id": test.run_id, "summary": test.summary}}
+    cfgs = per_seed(cfg)
+    train_run_ids = []
+    for c in cfgs:  # every train run is found before any test runs
+        train_run_id = c.test.train_run_id
+        if train_run_id is None and c.method.name in LEARNING_METHODS:
+            run = find_finished_train_run(client, experiment_id, c)
+            if run is None:
+                raise BadInput(
+                    f"no finished train run of method={c.method.name} seed={c.seed} with this"
+                    f" config in {uri}; run pipelines.train first or set test.train_run_id"
+                )
+            train_run_id = run.info.run_id
+        train_run_ids.append(train_run_id)
+    tests = []
+    for c, train_run_id in zip(cfgs, train_run_ids, strict=True):
+        labels = run_labels(c, env_name=choices.get("env") or "custom")
+        test = evaluate_stage(
+            c, client, experiment_id, labels, train_run_id=train_run_id, progress=cfg.progress
+        )
+        log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
+        tests.append({"seed": c.seed, "run_id": test.run_id, "summary": test.summary})
+    return {"tracking_uri": uri, "tests": tests}
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")

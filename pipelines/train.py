@@ -16,35 +16,49 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from lcbench.config import Config
-from lcbench.stages import evaluate_stage, train_stage
+from lcbench.config import Config, per_seed
+from lcbench.stages import evaluate_stage
+from lcbench.stages.train import train_stages
 from lcbench.tracking import run_labels
-from pipelines._common import CONF_DIR, open_store, precheck, run_job, summarized_sweep
+from pipelines._common import (
+    CONF_DIR,
+    RunFailed,
+    open_store,
+    precheck,
+    run_job,
+    summarized_sweep,
+)
 
 log = logging.getLogger("lcbench")
 
 
 def train_and_test(cfg: Config, choices: dict) -> dict:
+    """Train the job's seeds together (each its own run), then test each trained one."""
     client, experiment_id, uri = open_store(cfg)
-    labels = _labels(cfg, choices)
-    result = {"tracking_uri": uri}
-    train = train_stage(cfg, client, experiment_id, labels, progress=cfg.progress)
-    result["train"] = {"run_id": train.run_id, "status": train.status, "timing": train.timing}
-    if train.status == "finished":
-        log.info("train run %s finished: %s", train.run_id, json.dumps(train.timing))
-    elif train.status == "skipped":
-        log.info("train run %s already finished; skipped", train.run_id)
-    if cfg.train.test_after:
-        test = evaluate_stage(
-            cfg, client, experiment_id, labels, train_run_id=train.run_id, progress=cfg.progress
-        )
-        result["test"] = {"run_id": test.run_id, "status": test.status, "summary": test.summary}
-        log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
+    cfgs = per_seed(cfg)
+    labels = [run_labels(c, env_name=choices.get("env") or "custom") for c in cfgs]
+    trains = train_stages(cfgs, client, experiment_id, labels, progress=cfg.progress)
+    result = {"tracking_uri": uri, "runs": []}
+    failed = []
+    for c, label, train in zip(cfgs, labels, trains, strict=True):
+        entry = {"seed": c.seed, "train": {"run_id": train.run_id, "status": train.status}}
+        result["runs"].append(entry)
+        if train.status == "finished":
+            log.info("train run %s (seed %d) finished: %s", train.run_id, c.seed, train.timing)
+        elif train.status == "skipped":
+            log.info("train run %s (seed %d) already finished; skipped", train.run_id, c.seed)
+        elif train.status == "failed":
+            failed.append(f"seed {c.seed}: train run {train.run_id} FAILED")
+            continue
+        if cfg.train.test_after:
+            test = evaluate_stage(
+                c, client, experiment_id, label, train_run_id=train.run_id, progress=cfg.progress
+            )
+            entry["test"] = {"run_id": test.run_id, "status": test.status, "summary": test.summary}
+            log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
+    if failed:
+        raise RunFailed("; ".join(failed) + " (see the log above for why)")
     return result
-
-
-def _labels(cfg: Config, choices: dict) -> dict:
-    return run_labels(cfg, env_name=choices.get("env") or "custom")
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
