@@ -19,7 +19,7 @@ $(BIN)/lcbench-train: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "torch==2.13.0"
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev]" --config-settings editable_mode=compat
 	@touch $@
 
 setup: $(BIN)/lcbench-train  ## create .venv from nothing (torch CPU first, then lcbench)

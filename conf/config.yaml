@@ -12,6 +12,7 @@ defaults:
   - _self_
   - experiment: null        # experiment=paper_table|reward_ablation|smoke (sweeps, --multirun)
   - override hydra/launcher: joblib
+  - override hydra/sweeper: lcbench   # the basic sweeper, seeds grouped into jobs (seeds_per_job)
 
 hydra:
   job:

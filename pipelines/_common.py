@@ -100,13 +100,13 @@ def to_config(cfg: DictConfig) -> Config:
     return validate(OmegaConf.to_object(cfg))
 
 
-def compose_config(config_name: str, overrides: list[str]) -> DictConfig:
+def compose_config(config_name: str, overrides: list[str], hydra: bool = False) -> DictConfig:
     """`config_name` (a conf/ file or a registered schema) composed with `overrides`, inside a
-    running Hydra app or outside one."""
+    running Hydra app or outside one (`hydra`: with the hydra node)."""
     if GlobalHydra.instance().is_initialized():
-        return compose(config_name, overrides=list(overrides))
+        return compose(config_name, overrides=list(overrides), return_hydra_config=hydra)
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(config_name, overrides=list(overrides))
+        return compose(config_name, overrides=list(overrides), return_hydra_config=hydra)
 
 
 def precheck(

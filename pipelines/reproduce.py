@@ -8,6 +8,8 @@ ones, so repeating the command only does what is missing. The stages talk throug
 from __future__ import annotations
 
 import json
+import math
+import os
 import subprocess
 import sys
 import time
@@ -16,6 +18,7 @@ from pathlib import Path
 import hydra
 from omegaconf import OmegaConf
 
+from lcbench.names import LEARNING_METHODS
 from lcbench.report.build import ReportConfig
 from pipelines._common import CONF_DIR, BadInput, compose_config, precheck
 from pipelines.schema import ReproduceConfig
@@ -34,6 +37,10 @@ def check(cfg: ReproduceConfig) -> None:
         raise BadInput(f"launcher: unknown {cfg.launcher!r}; allowed: {', '.join(LAUNCHERS)}")
     if cfg.jobs < 1 and cfg.jobs != -1:
         raise BadInput(f"jobs: must be >= 1 or -1, got {cfg.jobs}")
+    if cfg.seeds_per_job is not None and cfg.seeds_per_job < 0:
+        raise BadInput(
+            f"seeds_per_job: must be >= 0 (0: all seeds together), got {cfg.seeds_per_job}"
+        )
 
 
 def report_config(overrides: list[str]) -> ReportConfig:
@@ -47,11 +54,33 @@ def typed(cfg) -> ReproduceConfig:
     return reproduce_cfg
 
 
+def seeds_per_job(experiment: str, jobs: int) -> int:
+    """All seeds of a configuration in one job, unless that leaves fewer learning jobs than
+    parallel jobs: then as many seeds per job as keeps every core busy."""
+    cfg = compose_config("config", [f"experiment={experiment}"], hydra=True)
+    params = dict(cfg.hydra.sweeper.params or {})
+    seeds = len(str(params.get("seed", "0")).split(","))
+    methods = str(params.get("method", cfg.method.name)).split(",")
+    configs = 1
+    for key, values in params.items():
+        if key not in ("seed", "method"):
+            configs *= len(str(values).split(","))
+    learning = configs * sum(m.strip() in LEARNING_METHODS for m in methods)
+    cores = os.cpu_count() or 1 if jobs == -1 else jobs
+    if learning == 0:
+        return 0
+    return max(1, min(seeds, math.ceil(seeds * learning / cores)))
+
+
 def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
     command = [sys.executable, "-m", "pipelines.train", "--multirun", f"experiment={experiment}"]
     command.append(f"hydra/launcher={cfg.launcher}")
     if cfg.launcher == "joblib":
         command.append(f"hydra.launcher.n_jobs={cfg.jobs}")
+    per_job = cfg.seeds_per_job
+    if per_job is None:
+        per_job = seeds_per_job(experiment, cfg.jobs)
+    command.append(f"hydra.sweeper.seeds_per_job={per_job}")
     return command + list(cfg.train_overrides)
 
 

@@ -22,6 +22,7 @@ class ReproduceConfig:
 
     experiments: list[str] = field(default_factory=lambda: ["paper_table", "reward_ablation"])
     jobs: int = -1  # parallel training jobs (joblib); -1: one per core
+    seeds_per_job: int | None = None  # seeds trained together per job; None: all (cores busy)
     launcher: str = "joblib"  # any conf/hydra/launcher option, e.g. submitit_slurm
     train_overrides: list[str] = field(default_factory=list)  # added to every sweep point
     report: bool = True

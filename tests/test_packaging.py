@@ -70,6 +70,16 @@ def test_the_wheel_installed_in_a_fresh_venv_runs_its_console_scripts(tmp_path):
     assert job.returncode == 0, job.stderr[-2000:]
     assert "name: rule_dqn" in job.stdout and "lap_length_m: 300.0" in job.stdout
     assert "enabled: true" in job.stdout  # the method's rule filter, from the packaged conf
+    sweep = subprocess.run(  # lcbench's sweeper is a Hydra plugin the wheel installs
+        [str(env_dir / "bin" / "lcbench-train"), "experiment=paper_table", "--cfg", "hydra"],
+        cwd=elsewhere,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
+    assert "lcbench_sweeper.grouped_sweeper.GroupedSweeper" in sweep.stdout
     bad = subprocess.run(
         [str(env_dir / "bin" / "lcbench-train"), "agent.lr=-1"],
         cwd=elsewhere,

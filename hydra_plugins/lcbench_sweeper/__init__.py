@@ -1,0 +1,1 @@
+"""lcbench's Hydra sweeper plugin (`hydra/sweeper=lcbench`): see `grouped_sweeper`."""

@@ -1,0 +1,76 @@
+"""Hydra's basic sweeper, with the seeds of a configuration grouped into jobs.
+
+`hydra/sweeper=lcbench` (lcbench's default) sweeps exactly as the basic sweeper does, then
+merges the points that differ only in `seed` into jobs of `seeds_per_job` seeds each
+(0: all of them): such a job gets `seed=<its first>` and `seeds=[...]`, and lcbench trains those
+seeds together in one process, each as its own MLflow run with results that do not depend on
+the grouping. With `seeds_per_job=1` (the default) every point is its own job, as with the
+basic sweeper.
+
+    python -m pipelines.train --multirun experiment=paper_table hydra.sweeper.seeds_per_job=5
+"""
+# No `from __future__ import annotations`: Hydra imports plugins without registering the module,
+# and dataclasses then cannot resolve string annotations.
+
+from dataclasses import dataclass
+
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.config_store import ConfigStore
+from hydra.core.override_parser.types import Override
+
+
+@dataclass
+class LcbenchSweeperConf:
+    _target_: str = "hydra_plugins.lcbench_sweeper.grouped_sweeper.GroupedSweeper"
+    max_batch_size: int | None = None
+    params: dict[str, str] | None = None
+    seeds_per_job: int = 1  # 0: every seed of a configuration in one job
+
+
+ConfigStore.instance().store(
+    group="hydra/sweeper", name="lcbench", node=LcbenchSweeperConf, provider="lcbench"
+)
+
+
+def group_seeds(jobs: list[list[str]], seeds_per_job: int) -> list[list[str]]:
+    """Merge jobs that differ only in their `seed=` override into jobs of `seeds_per_job`
+    seeds (0: all), in the order the jobs came; other jobs are kept as they are."""
+    if seeds_per_job == 1:
+        return jobs
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for job in jobs:
+        seeds = [o.split("=", 1)[1] for o in job if o.startswith("seed=")]
+        rest = tuple(o for o in job if not o.startswith("seed="))
+        groups.setdefault(rest, []).extend(seeds)
+    out = []
+    for rest, seeds in groups.items():
+        if not seeds:
+            out.append(list(rest))
+            continue
+        size = seeds_per_job or len(seeds)
+        for i in range(0, len(seeds), size):
+            chunk = seeds[i : i + size]
+            out.append([*rest, f"seed={chunk[0]}", f"seeds=[{','.join(chunk)}]"])
+    return out
+
+
+class GroupedSweeper(BasicSweeper):
+    def __init__(
+        self,
+        max_batch_size: int | None,
+        params: dict[str, str] | None = None,
+        seeds_per_job: int = 1,
+    ) -> None:
+        super().__init__(max_batch_size=max_batch_size, params=params)
+        if seeds_per_job < 0:
+            raise ValueError(f"hydra.sweeper.seeds_per_job={seeds_per_job}: must be >= 0")
+        self.seeds_per_job = seeds_per_job
+
+    def split_arguments(  # an instance method here: it needs seeds_per_job
+        self, overrides: list[Override], max_batch_size: int | None
+    ) -> list[list[list[str]]]:
+        (jobs,) = BasicSweeper.split_arguments(overrides, None)
+        jobs = group_seeds(jobs, self.seeds_per_job)
+        if max_batch_size is None:
+            return [jobs]
+        return list(BasicSweeper.split_overrides_to_chunks(jobs, max_batch_size))
