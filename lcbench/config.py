@@ -58,6 +58,7 @@ class TrainConfig:
     episodes: int = number(100, 1, 100_000)
     checkpoint_every: int = number(5, 1, 100_000, doc="episodes; metrics logged with them")
     test_after: bool = True  # the train pipeline runs the test stage right after training
+    restart: bool = False  # a run to resume without a usable checkpoint: start anew, not refuse
 
 
 @dataclass

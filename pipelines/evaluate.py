@@ -19,7 +19,15 @@ from lcbench.config import Config, per_seed
 from lcbench.names import LEARNING_METHODS
 from lcbench.stages import evaluate_stage, find_finished_train_run
 from lcbench.tracking import run_labels
-from pipelines._common import CONF_DIR, BadInput, open_store, precheck, run_job, summarized_sweep
+from pipelines._common import (
+    CONF_DIR,
+    BadInput,
+    RunFailed,
+    open_store,
+    precheck,
+    run_job,
+    summarized_sweep,
+)
 
 log = logging.getLogger("lcbench")
 
@@ -40,7 +48,7 @@ def evaluate(cfg: Config, choices: dict) -> dict:
                 )
             train_run_id = run.info.run_id
         train_run_ids.append(train_run_id)
-    tests = []
+    tests, busy = [], []
     for c, train_run_id in zip(cfgs, train_run_ids, strict=True):
         labels = run_labels(c, env_name=choices.get("env") or "custom")
         test = evaluate_stage(
@@ -48,6 +56,10 @@ def evaluate(cfg: Config, choices: dict) -> dict:
         )
         log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
         tests.append({"seed": c.seed, "run_id": test.run_id, "summary": test.summary})
+        if test.status == "not_started":  # the same test run driven by another process
+            busy.append(f"seed {c.seed}: test {test.reason}")
+    if busy:
+        raise RunFailed("; ".join(busy))
     return {"tracking_uri": uri, "tests": tests}
 
 

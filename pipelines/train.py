@@ -50,12 +50,17 @@ def train_and_test(cfg: Config, choices: dict) -> dict:
         elif train.status == "failed":
             failed.append(f"seed {c.seed}: train run {train.run_id} FAILED")
             continue
+        elif train.status == "not_started":  # driven elsewhere, or no usable checkpoint
+            failed.append(f"seed {c.seed}: {train.reason}")
+            continue
         if cfg.train.test_after:
             test = evaluate_stage(
                 c, client, experiment_id, label, train_run_id=train.run_id, progress=cfg.progress
             )
             entry["test"] = {"run_id": test.run_id, "status": test.status, "summary": test.summary}
             log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
+            if test.status == "not_started":
+                failed.append(f"seed {c.seed}: test {test.reason}")
     if failed:
         raise RunFailed("; ".join(failed) + " (see the log above for why)")
     return result

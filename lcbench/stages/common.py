@@ -14,10 +14,11 @@ log = logging.getLogger(__name__)
 @dataclass
 class StageResult:
     run_id: str | None
-    status: str  # "finished", "skipped" (found finished), "not_applicable"
+    status: str  # "finished", "skipped" (found finished), "not_applicable", "not_started"
     records: list[dict] = field(default_factory=list)
     summary: dict = field(default_factory=dict)
     timing: dict = field(default_factory=dict)
+    reason: str = ""  # why a run was "not_started" (driven elsewhere, no usable checkpoint)
 
 
 def close_on_error(run: tracking.Run, exc: BaseException) -> None:

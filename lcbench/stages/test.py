@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import tempfile
 from pathlib import Path
 
@@ -16,6 +17,8 @@ from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse
 from lcbench.stages.policy import PolicyFactory, policy_factory
+
+log = logging.getLogger(__name__)
 
 
 def evaluate_stage(
@@ -37,16 +40,25 @@ def evaluate_stage(
             note_reuse(existing, "test")
             return StageResult(existing.info.run_id, "skipped")
     elif existing is not None:  # an interrupted test run: test runs are short, start over
-        tracking.resume_run(client, existing.info.run_id).finish("KILLED")
+        old = tracking.claim_run(client, existing)
+        if isinstance(old, str):  # a live process is running this test: never two
+            log.error("test of seed %d not started here: %s", cfg.seed, old)
+            return StageResult(existing.info.run_id, "not_started", reason=old)
+        old.finish("KILLED")
     # Load the policy first: a missing checkpoint fails before any run or simulation starts.
     make_policy = policy_factory(cfg, client, train_run_id)
 
     extra = {"train_run_id": train_run_id} if train_run_id else {}
     tags = tracking.run_tags(cfg, labels, "test", **extra)
-    run = tracking.start_run(client, experiment_id, tracking.run_name(labels, "test"), tags)
+    name = tracking.run_name(labels, "test")
+    run = tracking.start_owned_run(client, experiment_id, name, tags, identity)
+    if isinstance(run, str):  # another process started the same test at the same moment
+        log.error("test of seed %d not started here: %s", cfg.seed, run)
+        return StageResult(None, "not_started", reason=run)
     try:
         run.log_config(dataclasses.asdict(cfg))
         records = run_episodes(cfg.env, make_policy, cfg.seed, cfg.test.episodes, progress)
+        run.check_lease()  # taken over meanwhile: its new owner logs the episodes
         run.log_episodes(records, "test", EPISODE_METRICS["test"])
         summary = summarize(records)
         run.log_summary(summary)

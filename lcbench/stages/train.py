@@ -29,31 +29,86 @@ def find_finished_train_run(client: MlflowClient, experiment_id: str, cfg: Confi
     return run if run is not None and run.info.status == "FINISHED" else None
 
 
+def _not_started(run_id: str, cfg: Config, reason: str) -> StageResult:
+    log.error("train seed %d not started here: %s", cfg.seed, reason)
+    return StageResult(run_id, "not_started", reason=reason)
+
+
+def _start(cfg: Config, client: MlflowClient, experiment_id: str, labels: dict):
+    """A new run owned by this process (its episodes all still to log), or a StageResult."""
+    identity = tracking.identity_tags(cfg, "train")
+    tags = tracking.run_tags(cfg, labels, "train")
+    name = tracking.run_name(labels, "train")
+    run = tracking.start_owned_run(client, experiment_id, name, tags, identity)
+    if isinstance(run, str):  # another process started the same run at the same moment
+        return _not_started(None, cfg, run), None
+    run.log_config(dataclasses.asdict(cfg))
+    run.logged = set()
+    return run, None
+
+
+def _checkpoint_note(run: tracking.Run) -> str:
+    problems = "; ".join(f"{slot} {why}" for slot, why in run.checkpoint_problems.items())
+    return f" ({problems})" if problems else ""
+
+
 def _open(cfg: Config, client: MlflowClient, experiment_id: str, labels: dict):
-    """(StageResult if the run is done, else (run, checkpoint or None)) for one seed."""
+    """(StageResult if the run is done or driven elsewhere, else (run, checkpoint or None))
+    for one seed. The run is held by this process (a lease, lcbench.tracking.lease) and
+    `run.logged` holds the episodes already logged, which are never logged again."""
     existing = tracking.find_run(client, experiment_id, tracking.identity_tags(cfg, "train"))
     if existing is not None and existing.info.status == "FINISHED":
         if cfg.tracking.skip_finished:
             note_reuse(existing, "train")
             return StageResult(existing.info.run_id, "skipped"), None
         existing = None
-    config = dataclasses.asdict(cfg)
     if existing is None:
-        tags = tracking.run_tags(cfg, labels, "train")
-        run = tracking.start_run(client, experiment_id, tracking.run_name(labels, "train"), tags)
-        run.log_config(config)
-        return run, None
-    run = tracking.resume_run(client, existing.info.run_id)
+        return _start(cfg, client, experiment_id, labels)
+    run = tracking.claim_run(client, existing)
+    if isinstance(run, str):  # a live process drives it: never two drivers of one run
+        return _not_started(existing.info.run_id, cfg, run), None
     checkpoint = run.load_checkpoint()
+    logged = run.logged_steps(EPISODE_SENTINEL)
+    if checkpoint is None and (run.checkpoint_problems or logged):
+        why = (
+            f"train run {run.run_id} has no usable checkpoint{_checkpoint_note(run)} and"
+            f" {len(logged)} episodes logged"
+        )
+        if not cfg.train.restart:
+            run.release()
+            return _not_started(
+                run.run_id,
+                cfg,
+                f"{why}; not starting over (that would log them again): rerun with"
+                " train.restart=true to start a new run and mark this one FAILED",
+            ), None
+        run.mark_restarted("a new run (train.restart=true)")  # FAILED first: not a rival
+        new, _ = _start(cfg, client, experiment_id, labels)
+        if isinstance(new, StageResult):
+            return new, None
+        run.set_tags({tracking.RESTARTED_BY_TAG: new.run_id})
+        log.warning("%s: restarted as run %s (train.restart=true)", why, new.run_id)
+        return new, None
+    run.resume()
     if checkpoint is not None:  # episodes checkpointed but not yet logged before the kill
-        logged = run.logged_steps(EPISODE_SENTINEL)
         missing = [r for r in checkpoint["records"] if r["episode"] not in logged]
         run.log_episodes(missing, "train", EPISODE_METRICS["train"])
+        logged |= {r["episode"] for r in missing}
         run.save_q_network(checkpoint["q_network"])  # in case the kill cut its upload short
+        log.info(
+            "resuming train run %s at episode %d (seed %d) from %s%s",
+            run.run_id,
+            checkpoint["episode"],
+            cfg.seed,
+            run.checkpoint_slot,
+            _checkpoint_note(run),
+        )
     else:  # killed before its first checkpoint, maybe even before its params were in
-        run.log_config(config)
-    start = checkpoint["episode"] if checkpoint else 0
-    log.info("resuming train run %s at episode %d (seed %d)", run.run_id, start, cfg.seed)
+        run.log_config(dataclasses.asdict(cfg))
+        log.info(
+            "resuming train run %s at episode 0 (seed %d): no checkpoint yet", run.run_id, cfg.seed
+        )
+    run.logged = logged
     return run, checkpoint
 
 
@@ -83,9 +138,15 @@ def train_stages(
 
     def on_checkpoint(agent: int, state: dict, new_records: list[dict]) -> None:
         run = runs[agent]
+        # episodes logged before (a resume from an older slot re-runs them) are not logged again
+        new_records = [r for r in new_records if r["episode"] not in run.logged]
         try:
+            run.check_lease()  # taken over by another process: stop without writing
             run.save_checkpoint(state, state["q_network"])
             run.log_episodes(new_records, "train", EPISODE_METRICS["train"])
+            run.logged.update(r["episode"] for r in new_records)
+        except tracking.LeaseLost:
+            raise
         except Exception as exc:
             raise tracking.TrackingError(
                 f"lost the tracking store after episode {state['episode']} ({first_line(exc)});"

@@ -16,16 +16,20 @@ from lcbench.tracking.identity import (
     run_tags,
     semantics_of,
 )
+from lcbench.tracking.lease import RESTARTED_BY_TAG, LeaseLost
 from lcbench.tracking.run import (
     Run,
+    claim_run,
     download_artifact,
     find_run,
     load_q_network,
     resume_run,
+    start_owned_run,
     start_run,
 )
 from lcbench.tracking.store import (
     PROJECT_DIR,
+    StoreRefused,
     TrackingError,
     TrackingLost,
     artifact_root,
@@ -38,13 +42,17 @@ from lcbench.tracking.store import (
 )
 
 __all__ = [
+    "RESTARTED_BY_TAG",
     "NOT_HASHED",
     "PACKAGES",
     "PROJECT_DIR",
+    "LeaseLost",
     "Run",
+    "StoreRefused",
     "TrackingError",
     "TrackingLost",
     "artifact_root",
+    "claim_run",
     "config_hash",
     "connect",
     "current_commit",
@@ -63,6 +71,7 @@ __all__ = [
     "run_name",
     "run_tags",
     "semantics_of",
+    "start_owned_run",
     "start_run",
     "unreachable_reason",
 ]

@@ -40,6 +40,7 @@ NOT_HASHED = (
     "experiment_name",
     "train.test_after",
     "train.checkpoint_every",
+    "train.restart",  # what to do with a run that has no usable checkpoint
     "test",
 )
 # Test keys that change what is recorded beside a test run's metrics, not the metrics.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import tempfile
 import time
 from collections.abc import Callable, Iterable
@@ -16,6 +17,14 @@ from mlflow.tracking import MlflowClient
 from lcbench.errors import first_line
 from lcbench.names import CHECKPOINT_SLOTS, CONFIG_ARTIFACT, Q_NETWORK_ARTIFACT
 from lcbench.tracking.identity import flatten
+from lcbench.tracking.lease import (
+    RESTARTED_BY_TAG,
+    Lease,
+    claim_existing,
+    claim_new,
+    owner_tags,
+    tag_filter,
+)
 from lcbench.tracking.store import TrackingError, TrackingLost, retry
 
 T = TypeVar("T")
@@ -27,11 +36,29 @@ MAX_PARAM_LENGTH = 6000
 class Run:
     """A run being written: batched metrics, checkpoints in two artifact slots, status."""
 
-    def __init__(self, client: MlflowClient, run_id: str) -> None:
+    def __init__(self, client: MlflowClient, run_id: str, lease: Lease | None = None) -> None:
         self.client = client
         self.run_id = run_id
+        self.lease = lease  # this process's hold on the run (lcbench.tracking.lease)
         self.seconds = 0.0  # wall time spent talking to the store, for `make bench`
         self._checkpoints = 0
+        # what load_checkpoint found: the slot it used and what was wrong with the others
+        self.checkpoint_slot: str | None = None
+        self.checkpoint_problems: dict[str, str] = {}
+
+    def check_lease(self) -> None:
+        """LeaseLost (one line) if another process has taken this run over."""
+        if self.lease is not None:
+            self.lease.check()
+
+    def release(self) -> None:
+        """Stop holding the run (its status stays as it is)."""
+        if self.lease is not None:
+            self.lease.release()
+
+    def resume(self) -> None:
+        """Mark the run RUNNING again (a resumed training run)."""
+        self._call(self.client.update_run, self.run_id, status="RUNNING")
 
     def _call(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         t0 = time.perf_counter()
@@ -104,31 +131,59 @@ class Run:
             self.log_artifact(path, str(Path(artifact).parent))
 
     def load_checkpoint(self) -> dict | None:
-        """The newest checkpoint that loads, or None when the run has none yet."""
+        """The newest checkpoint that loads, or None when no slot does. Sets `checkpoint_slot`
+        (the slot used) and `checkpoint_problems` (slot: why it was not used) for the caller to
+        say, e.g. a slot truncated by a kill or one that does not load as weights only."""
         best = None
+        self.checkpoint_slot, self.checkpoint_problems = None, {}
+        folder = str(Path(CHECKPOINT_SLOTS[0]).parent)
+        stored = {a.path for a in self._call(self.client.list_artifacts, self.run_id, folder)}
         with tempfile.TemporaryDirectory() as tmp:
             for i, slot in enumerate(CHECKPOINT_SLOTS):
+                if slot not in stored:
+                    continue
                 try:
                     local = self._call(self.client.download_artifacts, self.run_id, slot, tmp)
                     state = torch.load(local, weights_only=True)
-                except TrackingLost:  # not "no checkpoint": starting over would log twice
+                    episode = int(state["episode"])
+                except TrackingError:  # not "no checkpoint": starting over would log twice
                     raise
-                except Exception:  # missing, truncated by a kill, or not weights only
+                except Exception as exc:  # truncated by a kill, or not weights only
+                    self.checkpoint_problems[slot] = _load_problem(exc)
                     continue
-                if best is None or state["episode"] > best[1]["episode"]:
+                if best is None or episode > best[1]["episode"]:
                     best = (i, state)
         if best is None:
             return None
         self._checkpoints = best[0] + 1  # next write goes to the other slot
+        self.checkpoint_slot = CHECKPOINT_SLOTS[best[0]]
         return best[1]
 
     def finish(self, status: str = "FINISHED") -> None:
-        self._call(self.client.set_terminated, self.run_id, status)
+        """End the run with `status`, unless another process has taken it over (then its
+        status is that process's to set)."""
+        try:
+            if self.lease is None or self.lease.lost is None:
+                self._call(self.client.set_terminated, self.run_id, status)
+        finally:
+            self.release()
+
+    def mark_restarted(self, by: str) -> None:
+        """The run is given up for `by` (a new run): FAILED, tagged with who restarted it."""
+        self.set_tags({RESTARTED_BY_TAG: by})
+        self.finish("FAILED")
+
+
+def _load_problem(exc: BaseException) -> str:
+    """Why an artifact did not load, in a few words: refused (it would run code) or damaged."""
+    if isinstance(exc, pickle.UnpicklingError) and "Weights only load failed" in str(exc):
+        return "refused: does not load as weights only"
+    return f"damaged ({type(exc).__name__}: {first_line(exc)[:120]})"
 
 
 def find_run(client: MlflowClient, experiment_id: str, tags: dict[str, str]):
     """The newest run carrying all `tags`, or None."""
-    query = " and ".join(f"tags.`{k}` = '{v}'" for k, v in tags.items())
+    query = tag_filter(tags)
     runs = retry(
         client.search_runs,
         [experiment_id],
@@ -144,9 +199,34 @@ def start_run(client: MlflowClient, experiment_id: str, name: str, tags: dict[st
     return Run(client, run.info.run_id)
 
 
-def resume_run(client: MlflowClient, run_id: str) -> Run:
+def resume_run(client: MlflowClient, run_id: str, lease: Lease | None = None) -> Run:
     retry(client.update_run, run_id, status="RUNNING")
-    return Run(client, run_id)
+    return Run(client, run_id, lease)
+
+
+def start_owned_run(
+    client: MlflowClient,
+    experiment_id: str,
+    name: str,
+    tags: dict[str, str],
+    identity: dict[str, str],
+) -> Run | str:
+    """A new run owned by this process, or the one-line reason why not: another process
+    started the same run (same `identity`) at the same moment and won (ours is deleted)."""
+    run = retry(client.create_run, experiment_id, tags={**tags, **owner_tags()}, run_name=name)
+    claim = claim_new(client, experiment_id, identity, run.info.run_id)
+    if isinstance(claim, str):
+        return claim
+    return Run(client, run.info.run_id, claim)
+
+
+def claim_run(client: MlflowClient, run) -> Run | str:
+    """An existing run (an MLflow Run) held by this process, or the one-line reason why not:
+    another live process drives it. Its status is not changed (`Run.resume` does that)."""
+    claim = claim_existing(client, run)
+    if isinstance(claim, str):
+        return claim
+    return Run(client, run.info.run_id, claim)
 
 
 def download_artifact(
@@ -168,8 +248,12 @@ def load_q_network(client: MlflowClient, run_id: str) -> dict:
         try:
             return torch.load(local, weights_only=True)
         except Exception as exc:  # pickle.UnpicklingError for anything but tensors and plain data
-            msg = (
-                f"run {run_id}: {Q_NETWORK_ARTIFACT} does not load as weights only"
-                f" ({type(exc).__name__}); refusing to run code from an artifact"
-            )
+            problem = _load_problem(exc)
+            if problem.startswith("refused"):
+                msg = (
+                    f"run {run_id}: {Q_NETWORK_ARTIFACT} does not load as weights only"
+                    f" ({type(exc).__name__}); refusing to run code from an artifact"
+                )
+            else:
+                msg = f"run {run_id}: {Q_NETWORK_ARTIFACT} is {problem}"
             raise TrackingError(msg) from None
