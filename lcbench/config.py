@@ -26,12 +26,14 @@ NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
 
 @dataclass
 class EpsilonConfig:
-    """`report`: start x decay**updates, floored; `staged`: the code's floors by episode."""
+    """`report`: start x decay**rounds, floored; `staged`: the published code's, step by step,
+    with (until episode, value) stages of the decay and the floor (`lcbench.agents.epsilon`)."""
 
     schedule: str = choice("report", EPSILON_SCHEDULES)
     start: float = number(1.0, 0.0, 1.0)
-    decay: float = number(0.99985, 0.0, 1.0, open_low=True, doc="per update")
+    decay: float = number(0.99985, 0.0, 1.0, open_low=True, doc="per round of updates")
     floor: float = number(0.03, 0.0, 1.0)
+    staged_decays: list[list[float]] = field(default_factory=lambda: [[5.0, 0.9]])
     staged_floors: list[list[float]] = field(default_factory=lambda: [[40.0, 0.3], [70.0, 0.1]])
 
 
@@ -41,7 +43,9 @@ class AgentConfig:
 
     lr: float = number(0.00025, 0.0, 1.0, open_low=True, doc="Adam's learning rate")
     gamma: float = number(0.9, 0.0, 0.9999, doc="discount")
-    batch_size: int = number(16, 1, 4096, doc="8 lane-change + 8 keep-lane transitions")
+    batch_size: int = number(16, 1, 4096, doc="transitions drawn per decision (8 + 8)")
+    updates_per_decision: int = number(1, 1, 4096, doc="gradient steps over that draw")
+    update_batch: int | None = None  # transitions per step; None: batch_size / updates
     two_memories: bool = True
     memory_size: int = number(20_000, 1, 10_000_000, doc="transitions per memory")
     target_update_every: int = number(10, 1, 1_000_000, doc="updates between target copies")
@@ -105,6 +109,21 @@ def validate(cfg: Config) -> Config:
     agent = cfg.agent
     if agent.two_memories and agent.batch_size % 2:
         fail("agent.batch_size", agent.batch_size, "must be even with two memories (8 + 8)")
+    steps = agent.updates_per_decision
+    if agent.batch_size % steps:
+        fail("agent.updates_per_decision", steps, "must divide agent.batch_size")
+    if agent.update_batch is not None and agent.update_batch * steps != agent.batch_size:
+        fail(
+            "agent.update_batch",
+            agent.update_batch,
+            "times agent.updates_per_decision must equal agent.batch_size",
+        )
+    for key in ("staged_decays", "staged_floors"):
+        for stage in getattr(agent.epsilon, key):
+            if len(stage) != 2 or not 0 <= stage[1] <= 1 or stage[0] < 0:
+                fail(
+                    f"agent.epsilon.{key}", stage, "expected [until episode >= 0, value in [0, 1]]"
+                )
     if agent.memory_size < agent.batch_size:
         fail("agent.memory_size", agent.memory_size, "smaller than a batch")
     if agent.epsilon.floor > agent.epsilon.start:

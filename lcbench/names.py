@@ -47,6 +47,9 @@ EPISODE_METRICS = {
     "train": (
         "avg_speed_mph",
         "lane_changes",
+        "lane_change_requests",
+        "illegal_requests",
+        "code_lane_changes",
         "collisions",
         "chain_collisions",
         "return",
@@ -60,6 +63,9 @@ EPISODE_METRICS = {
     "test": (
         "avg_speed_mph",
         "lane_changes",
+        "lane_change_requests",
+        "illegal_requests",
+        "code_lane_changes",
         "collisions",
         "chain_collisions",
         "rule_vetoes",
@@ -72,6 +78,9 @@ EPISODE_METRICS = {
 EPISODE_INFO = {
     "avg_speed_mph": "episode_avg_speed_mph",
     "lane_changes": "episode_lane_changes",
+    "lane_change_requests": "episode_lane_change_requests",
+    "illegal_requests": "episode_illegal_requests",
+    "code_lane_changes": "episode_code_lane_changes",
     "collisions": "episode_collisions",
     "chain_collisions": "episode_chain_collisions",
     "rule_vetoes": "episode_rule_vetoes",

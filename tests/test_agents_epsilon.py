@@ -1,4 +1,5 @@
-"""Exploration schedules: the report's and the published code's."""
+"""Exploration schedules: the report's (closed form) and the published code's (step by step),
+each against a direct transcription of its rule."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import math
 
 import pytest
 
-from lcbench.agents.epsilon import epsilon_report, epsilon_staged, make_schedule
+from lcbench.agents.epsilon import Epsilon, epsilon_report
 from lcbench.config import EpsilonConfig
 
 
@@ -21,14 +22,52 @@ def test_report_epsilon_schedule():
     assert epsilon_report(33_000) == 0.03
 
 
-def test_staged_epsilon_schedule_uses_the_codes_floors():
-    assert epsilon_staged(20_000, episode=10) == 0.3  # 0.99985**20000 = 0.0498 < 0.3
-    assert epsilon_staged(20_000, episode=39) == 0.3
-    assert epsilon_staged(20_000, episode=40) == 0.1
-    assert epsilon_staged(20_000, episode=70) == pytest.approx(0.99985**20_000)
-    assert epsilon_staged(30_000, episode=70) == 0.03
-    assert epsilon_staged(100, episode=0) == pytest.approx(0.99985**100)
-    cfg = EpsilonConfig(schedule="staged", staged_floors=[[40.0, 0.3], [70.0, 0.1]])
-    assert make_schedule(cfg)(20_000, 50) == 0.1
-    cfg.schedule = "report"
-    assert make_schedule(cfg)(20_000, 50) == pytest.approx(0.0498, 1e-2)
+def code_epsilon(rounds_per_episode: list[int]) -> list[float]:
+    """The published code's rule as written in docs/paper.md, episodes counted from 1: start
+    1.0; per replay, epsilon = max(epsilon * decay, floor); decay 0.9 and floor 0.3 at first,
+    decay 0.99985 from episode 6, floor 0.10 from episode 41, 0.03 from episode 71."""
+    epsilon, after = 1.0, []
+    for episode, rounds in enumerate(rounds_per_episode, start=1):
+        decay = 0.9 if episode < 6 else 0.99985
+        floor = 0.3 if episode < 41 else 0.10 if episode < 71 else 0.03
+        for _ in range(rounds):
+            epsilon = max(epsilon * decay, floor)
+        after.append(epsilon)
+    return after
+
+
+def test_the_staged_schedule_is_the_published_codes():
+    rounds = [330] * 100
+    expected = code_epsilon(rounds)
+    schedule = Epsilon(EpsilonConfig(schedule="staged"))
+    got = []
+    for episode, n in enumerate(rounds):  # the config counts episodes from 0
+        for _ in range(n):
+            schedule.after_round(episode)
+        got.append(schedule.current())
+    assert got == pytest.approx(expected, rel=0, abs=0)  # the same floats, step for step
+    assert got[0] == 0.3  # 0.9 decay reaches the floor within the first episode
+    assert got[4] == 0.3 and got[39] == 0.3  # 0.99985 from episode 6 cannot go under 0.3
+    assert 0.10 < got[45] < 0.3 and got[69] == pytest.approx(0.1)
+    # from 0.3 to the 0.10 floor takes ln(1/3) / ln(0.99985) ~ 7,324 rounds (~22 episodes)
+    assert sum(1 for g in got[40:] if g > 0.1) == math.ceil(7324 / 330) - 1
+    assert got[-1] == pytest.approx(max(0.03, 0.1 * 0.99985 ** (330 * 30)), abs=1e-12)
+
+
+def test_the_staged_schedule_resumes_from_its_state():
+    a = Epsilon(EpsilonConfig(schedule="staged"))
+    for episode in range(50):
+        a.after_round(episode)
+    b = Epsilon(EpsilonConfig(schedule="staged"))
+    b.load_state_dict(a.state_dict())
+    for episode in range(50, 60):
+        a.after_round(episode)
+        b.after_round(episode)
+    assert a.current() == b.current() and a.rounds == b.rounds == 60
+
+
+def test_the_report_schedule_counts_rounds():
+    schedule = Epsilon(EpsilonConfig())
+    for _ in range(1000):
+        schedule.after_round(0)
+    assert schedule.current() == epsilon_report(1000)

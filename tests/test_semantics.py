@@ -72,9 +72,10 @@ def learner_digest() -> str:
             terminated=torch.tensor([i % 97 == 96, i % 89 == 88]),
         )
         learner.store(transition, [0, 1])
-        for agent, loss in sorted(learner.update([0, 1] if i % 5 else [1]).items()):
+        episodes = [i // 40, i // 40]
+        for agent, loss in sorted(learner.update([0, 1] if i % 5 else [1], episodes).items()):
             _feed(h, np.float64(loss), np.int64(agent))
-        _feed(h, np.float64(learner.epsilon(0, i // 40)))
+        _feed(h, np.float64(learner.epsilon(0)))
         _feed(h, np.array(learner.act(transition.grid, transition.ego, [0.3, 0.3])))
     for agent in (0, 1):
         for key, value in sorted(learner.q_network(agent).items()):

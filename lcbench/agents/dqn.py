@@ -30,7 +30,7 @@ from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 from tqdm import tqdm
 
-from lcbench.agents.epsilon import make_schedule
+from lcbench.agents.epsilon import Epsilon
 from lcbench.agents.network import LaneChangeQNet, StackedQNet, make_actor
 from lcbench.agents.optim import StackedAdam
 from lcbench.agents.replay import StackedMemory, Transitions
@@ -71,16 +71,16 @@ class DQNLearner:
         self.memory = StackedMemory(k, cfg.memory_size, cfg.batch_size, cfg.two_memories)
         self.explore_rng = [torch.Generator().manual_seed(stream_seed(s, "explore")) for s in seeds]
         self.replay_rng = [torch.Generator().manual_seed(stream_seed(s, "replay")) for s in seeds]
-        self.epsilon_of = make_schedule(cfg.epsilon)
-        self.updates = [0] * k
+        self.exploration = [Epsilon(cfg.epsilon) for _ in seeds]
+        self.updates = [0] * k  # gradient steps
         self.decisions = [0] * k
-        self.target_counter = [0] * k
+        self.target_counter = [0] * k  # rounds (decisions with updates) since the last copy
 
     def __len__(self) -> int:
         return len(self.seeds)
 
-    def epsilon(self, agent: int, episode: int) -> float:
-        return self.epsilon_of(self.updates[agent], episode)
+    def epsilon(self, agent: int) -> float:
+        return self.exploration[agent].current()
 
     @torch.no_grad()
     def act(self, grid: torch.Tensor, ego: torch.Tensor, eps: list[float | None]):
@@ -103,8 +103,12 @@ class DQNLearner:
         for agent in agents:
             self.decisions[agent] += 1
 
-    def update(self, agents: list[int]) -> dict[int, float]:
-        """One gradient step for each of `agents` whose memories hold a batch; its loss."""
+    def update(self, agents: list[int], episodes: list[int] | None = None) -> dict[int, float]:
+        """One round of updates for each of `agents` whose memories hold a batch: draw
+        `batch_size` transitions, take `updates_per_decision` gradient steps on consecutive
+        slices of them, then advance epsilon (by each agent's current episode) and the target
+        copy once; the mean loss."""
+        episodes = episodes if episodes is not None else [0] * len(self)
         ready = self.memory.ready()
         mask = torch.zeros(len(self), dtype=torch.bool)
         mask[agents] = True
@@ -112,6 +116,25 @@ class DQNLearner:
         if not ready.any():
             return {}
         batch = self.memory.sample(ready, self.replay_rng)
+        steps = self.cfg.updates_per_decision
+        size = self.cfg.batch_size // steps
+        losses = sum(self._step(batch.slice(i * size, (i + 1) * size), ready) for i in range(steps))
+        stepped = ready.nonzero().flatten().tolist()
+        due = torch.zeros(len(self), dtype=torch.bool)
+        for agent in stepped:
+            self.updates[agent] += steps
+            self.exploration[agent].after_round(episodes[agent])
+            self.target_counter[agent] += 1
+            if self.target_counter[agent] == self.cfg.target_update_every:
+                self.target_counter[agent] = 0
+                due[agent] = True
+        if due.any():
+            self.target.copy_from(self.online, due)
+        values = (losses / steps).tolist()
+        return {agent: values[agent] for agent in stepped}
+
+    def _step(self, batch: Transitions, ready: torch.Tensor) -> torch.Tensor:
+        """One gradient step of the ready agents on their batch; each agent's loss (K,)."""
         q = self.online(batch.grid, batch.ego)
         q = q.gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
@@ -123,18 +146,7 @@ class DQNLearner:
         params = list(self.online.params.values())
         grads = torch.autograd.grad(loss[ready].sum(), params)
         self.adam.step(self.online.flat_grad(grads), ready)
-        stepped = ready.nonzero().flatten().tolist()
-        due = torch.zeros(len(self), dtype=torch.bool)
-        for agent in stepped:
-            self.updates[agent] += 1
-            self.target_counter[agent] += 1
-            if self.target_counter[agent] == self.cfg.target_update_every:
-                self.target_counter[agent] = 0
-                due[agent] = True
-        if due.any():
-            self.target.copy_from(self.online, due)
-        values = loss.detach().tolist()
-        return {agent: values[agent] for agent in stepped}
+        return loss.detach()
 
     def finite(self, agent: int) -> bool:
         return bool(torch.isfinite(self.online.flat[agent]).all())
@@ -156,6 +168,7 @@ class DQNLearner:
             "updates": self.updates[agent],
             "decisions": self.decisions[agent],
             "target_counter": self.target_counter[agent],
+            "epsilon": self.exploration[agent].state_dict(),
         }
 
     def load_state_dict(self, agent: int, state: dict) -> None:
@@ -169,6 +182,7 @@ class DQNLearner:
         self.updates[agent] = state["updates"]
         self.decisions[agent] = state["decisions"]
         self.target_counter[agent] = state["target_counter"]
+        self.exploration[agent].load_state_dict(state["epsilon"])
 
 
 PARTS = ("simulation", "plumbing", "update", "checkpoint")
@@ -249,9 +263,7 @@ def train_dqn(
                 seen = [o if o is not None else blank for o in obs]
                 grid = torch.from_numpy(np.stack([o["grid"] for o in seen]))
                 ego = torch.from_numpy(np.stack([o["ego"] for o in seen]))
-                eps = [
-                    learner.epsilon(a, episode[a]) if active[a] else None for a in range(k_agents)
-                ]
+                eps = [learner.epsilon(a) if active[a] else None for a in range(k_agents)]
                 actions = learner.act(grid, ego, eps)
             with watch("simulation"):
                 steps = laps.step(actions)
@@ -260,7 +272,7 @@ def train_dqn(
                 next_obs = [s[0] if s is not None else blank for s in steps]
                 learner.store(_transitions(grid, ego, actions, steps, next_obs), now)
             with watch("update"):
-                step_losses = learner.update(now)
+                step_losses = learner.update(now, episode)
             for a in now:
                 next_o, reward, terminated, truncated, info = steps[a]
                 returns[a] += float(reward)
@@ -277,7 +289,7 @@ def train_dqn(
                     "episode": episode[a],
                     **{name: float(info[key]) for name, key in EPISODE_INFO.items()},
                     "return": returns[a],
-                    "epsilon": learner.epsilon(a, episode[a]),
+                    "epsilon": learner.epsilon(a),
                     "updates": learner.updates[a],
                     "loss": float(np.mean(losses[a])) if losses[a] else None,
                 }

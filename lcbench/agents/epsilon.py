@@ -1,4 +1,13 @@
-"""Exploration schedules of docs/paper.md: the report's and the published code's."""
+"""Exploration schedules (docs/paper.md): the report's and the published code's.
+
+`report`: epsilon_0 times the decay per round of updates, never under the floor (a closed form
+of the round count). `staged`: the published code's, step by step from the current value,
+`epsilon = max(epsilon * decay, floor)` once per round, with the decay and the floor set by the
+episode: 0.9 and 0.3 at first, decay 0.99985 from episode 6, floor 0.10 from episode 41 and
+0.03 from episode 71 (episodes counted from 1 as in the code; the config counts from 0). A
+round is one decision's updates: one gradient step for the paper's learner, sixteen for the
+code's, whose epsilon decays once per decision.
+"""
 
 from __future__ import annotations
 
@@ -7,31 +16,43 @@ from collections.abc import Sequence
 from lcbench.config import EpsilonConfig
 
 
-def epsilon_report(updates: int, start: float = 1.0, decay: float = 0.99985, floor: float = 0.03):
-    """epsilon_0 times decay per gradient update, never under the floor."""
-    return max(floor, start * decay**updates)
+def epsilon_report(rounds: int, start: float = 1.0, decay: float = 0.99985, floor: float = 0.03):
+    """epsilon_0 times decay per round, never under the floor."""
+    return max(floor, start * decay**rounds)
 
 
-def epsilon_staged(
-    updates: int,
-    episode: int,
-    start: float = 1.0,
-    decay: float = 0.99985,
-    floor: float = 0.03,
-    staged_floors: Sequence[Sequence[float]] = ((40, 0.3), (70, 0.1)),
-) -> float:
-    """The code's variant: the floor is 0.3 before episode 40, 0.10 before 70, then `floor`."""
-    stage_floor = floor
-    for until_episode, value in sorted(staged_floors, reverse=True):
+def staged_value(stages: Sequence[Sequence[float]], episode: int, default: float) -> float:
+    """The value of the first (until episode, value) stage the episode is before, else default."""
+    for until_episode, value in sorted(stages):
         if episode < until_episode:
-            stage_floor = value
-    return max(stage_floor, start * decay**updates)
+            return value
+    return default
 
 
-def make_schedule(cfg: EpsilonConfig):
-    """A function (updates, episode) -> epsilon built from `agent.epsilon`."""
-    kw = dict(start=cfg.start, decay=cfg.decay, floor=cfg.floor)
-    if cfg.schedule == "staged":
-        floors = [tuple(f) for f in cfg.staged_floors]
-        return lambda updates, episode: epsilon_staged(updates, episode, staged_floors=floors, **kw)
-    return lambda updates, episode: epsilon_report(updates, **kw)
+class Epsilon:
+    """One agent's exploration rate under `cfg`, advanced once per round of updates."""
+
+    def __init__(self, cfg: EpsilonConfig) -> None:
+        self.cfg = cfg
+        self.rounds = 0
+        self.value = cfg.start  # the staged schedule's running value
+
+    def current(self) -> float:
+        c = self.cfg
+        if c.schedule == "staged":
+            return self.value
+        return epsilon_report(self.rounds, c.start, c.decay, c.floor)
+
+    def after_round(self, episode: int) -> None:
+        c = self.cfg
+        self.rounds += 1
+        if c.schedule == "staged":
+            decay = staged_value(c.staged_decays, episode, c.decay)
+            floor = staged_value(c.staged_floors, episode, c.floor)
+            self.value = max(self.value * decay, floor)
+
+    def state_dict(self) -> dict:
+        return {"rounds": self.rounds, "value": self.value}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rounds, self.value = state["rounds"], state["value"]

@@ -36,6 +36,10 @@ class Transitions:
     next_ego: torch.Tensor
     terminated: torch.Tensor
 
+    def slice(self, start: int, stop: int) -> Transitions:
+        """Transitions start..stop of each agent's batch (dim 1)."""
+        return Transitions(**{f: getattr(self, f)[:, start:stop] for f in FIELDS})
+
 
 class StackedMemory:
     """K agents' memories. With `two`, a transition whose action asked for a lane change (1 or

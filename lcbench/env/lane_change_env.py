@@ -32,7 +32,16 @@ from lcbench.safety import RuleFilter
 KEEP, RIGHT, LEFT = 0, 1, 2
 EGO_START_X = 200.0
 ROAD_MARGIN_M = 200.0
-EPISODE_TOTALS = ("lane_changes", "collisions", "chain_collisions", "rule_vetoes", "decisions")
+EPISODE_TOTALS = (
+    "lane_changes",  # executed
+    "lane_change_requests",  # every decision other than keep, illegal and vetoed ones included
+    "illegal_requests",  # left from the leftmost lane, right from the rightmost
+    "code_lane_changes",  # what the published code counted: executed + illegal
+    "collisions",
+    "chain_collisions",
+    "rule_vetoes",
+    "decisions",
+)
 # highway-env's own keys this environment keeps in its config (rendering, mostly)
 HIGHWAY_ENV_KEYS = frozenset(
     {
@@ -354,6 +363,9 @@ class LaneChangeEnv(AbstractEnv):
         for key, value in (
             ("decisions", 1),
             ("lane_changes", int(request.executed)),
+            ("lane_change_requests", int(request.requested)),
+            ("illegal_requests", int(request.illegal)),
+            ("code_lane_changes", int(request.executed or request.illegal)),
             ("collisions", period.collisions),
             ("chain_collisions", period.chain),
             ("rule_vetoes", int(request.vetoed)),
