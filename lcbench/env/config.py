@@ -16,7 +16,9 @@ from lcbench.checks import check_fields, choice, fail, number, pair
 from lcbench.env.reward import REWARD_VARIANTS, reward_params
 from lcbench.errors import ConfigError
 
-TRAFFIC_CORES = ("fast", "highway_env")
+TRAFFIC_CORES = ("fast", "highway_env", "sumo")
+SUMO_CAR_FOLLOW_MODELS = ("Krauss", "IDM")
+SUMO_LANE_CHANGE_MODELS = ("LC2013", "SL2015")
 MIN_SPAWN_GAP_M = 12.0
 """No two traffic cars are placed closer than this in one lane (bounds the density)."""
 
@@ -57,6 +59,13 @@ class EnvConfig:
     collision_terminates: bool = False
     chain_window_s: float = number(5.0, 0.0, 600.0, doc="s after an ego lane change")
     chain_zone_m: list[float] = pair([-100.0, 20.0], -2000.0, 2000.0, doc="x - ego x, m")
+    # The SUMO core's own keys (`traffic_core: sumo`, lcbench/env/sumo_traffic.py); the other
+    # cores ignore them.
+    sumo_car_follow_model: str = choice("Krauss", SUMO_CAR_FOLLOW_MODELS)
+    sumo_lane_change_model: str = choice("LC2013", SUMO_LANE_CHANGE_MODELS)
+    sumo_lane_change_duration_s: float = number(1.5, 0.0, 10.0, doc="LC2013: 0 is instant")
+    sumo_lateral_resolution_m: float = number(0.8, 0.0, 4.0, open_low=True, doc="SL2015, m")
+    sumo_sigma: float = number(0.5, 0.0, 1.0, doc="driver imperfection")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> EnvConfig:

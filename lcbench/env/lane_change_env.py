@@ -63,9 +63,17 @@ HIGHWAY_ENV_KEYS = frozenset(
 )
 
 
-def traffic_core_class(name: str) -> type[TrafficCore]:
+def traffic_core_class(name: str, params: EnvConfig | None = None) -> Callable[..., TrafficCore]:
+    """The core `traffic_core: name` makes, called as core(road, traffic_params, rng); the SUMO
+    core also reads its own keys from `params` (the defaults without)."""
     if name == "highway_env":
         return HighwayEnvTraffic
+    if name == "sumo":
+        from functools import partial
+
+        from lcbench.env.sumo_traffic import SumoOptions, SumoTraffic
+
+        return partial(SumoTraffic, options=SumoOptions.from_env(params or EnvConfig()))
     from lcbench.env.fast_traffic import FastTraffic
 
     return FastTraffic
@@ -234,7 +242,7 @@ class LaneChangeEnv(AbstractEnv):
 
             core, lap = self._shared
             return FastTraffic(road, params, rng, core=core, lap=lap)
-        return traffic_core_class(self.params.traffic_core)(road, params, rng)
+        return traffic_core_class(self.params.traffic_core, self.params)(road, params, rng)
 
     def attach(self, core, lap: int) -> None:
         """Simulate this env's laps as lap `lap` of a fast core shared with other envs."""
@@ -425,6 +433,13 @@ class LaneChangeEnv(AbstractEnv):
             **{f"episode_{k}": t[k] for k in EPISODE_TOTALS},
             "episode_avg_speed_mph": self.distance / self.time / MPH if self.time > 0 else 0.0,
         }
+
+    def close(self) -> None:
+        """Close the viewer and what the traffic core holds (the SUMO core's simulation)."""
+        close_traffic = getattr(getattr(self, "traffic", None), "close", None)
+        if close_traffic is not None:
+            close_traffic()
+        super().close()
 
     def render(self):
         """Render as highway-env does, also under SDL_VIDEODRIVER=dummy.

@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 from lcbench.env.config import EnvConfig
+from lcbench.errors import ConfigError
 
 STAGES = {"train": 0, "test": 1}
 
@@ -95,7 +96,16 @@ class FastLapsEnv(LoopedLaps):
 
 
 def make_laps(env_cfg: EnvConfig, seeds: Sequence[int], stage: str) -> LoopedLaps:
-    """The fastest laps for this config: one fast core for all laps, else looped envs."""
+    """The fastest laps for this config: one fast core for all laps, else looped envs.
+
+    `traffic_core: sumo` drives one lap per process: libsumo runs one simulation per process
+    (`lcbench.env.sumo_traffic`), so more laps are refused here, in one line, before any env
+    is made."""
+    if env_cfg.traffic_core == "sumo" and len(seeds) > 1:
+        raise ConfigError(
+            f"traffic_core=sumo runs one lap per process (libsumo), got {len(seeds)} seeds "
+            "in one job; use seeds_per_job 1 (or one seed per run)"
+        )
     if env_cfg.traffic_core == "fast":
         return FastLapsEnv(env_cfg, seeds, stage)
     return LoopedLaps(env_cfg, seeds, stage)
