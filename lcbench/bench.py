@@ -104,6 +104,12 @@ def lap_throughput(
         observe_s_per_decision=_observe_cost(env.observation_type.observe),
     )
     result.notes.append(f"{env.traffic.params.vehicles_count} traffic vehicles")
+    sumo_s = getattr(env.traffic, "sumo_seconds", None)  # the SUMO core's libsumo stepping
+    if sumo_s is not None:
+        result.notes.append(
+            f"SUMO's own step (libsumo simulationStep): {sumo_s:.2f} s of the {wall:.2f} s;"
+            " the rest is lcbench's ego, observation, reward and the Python calls into SUMO"
+        )
     env.close()
     return result
 
@@ -214,6 +220,19 @@ def format_comparison(fast: Throughput, stock: Throughput, highway: Throughput) 
         )
     lines.extend(FAIRNESS_NOTES)
     return lines
+
+
+def format_sumo(fast: Throughput, sumo: Throughput) -> list[str]:
+    """The SUMO core beside the fast core of the same run."""
+    laps = "laps" if fast.full_lap and sumo.full_lap else "runs"
+    rate = sumo.decisions_per_s / fast.decisions_per_s
+    cpu = (fast.cpu_s / fast.decisions) / (sumo.cpu_s / sumo.decisions)
+    return [
+        f"SUMO core beside the fast core ({laps} of their own traffic, the same policy):"
+        f" {sumo.wall_s:.2f} s vs {fast.wall_s:.2f} s wall, {sumo.decisions_per_s:.0f} vs"
+        f" {fast.decisions_per_s:.0f} decisions/s ({rate:.2f}x; by CPU time per decision:"
+        f" {cpu:.2f}x)",
+    ]
 
 
 # ----------------------------------------------------------------------------- training

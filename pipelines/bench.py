@@ -1,7 +1,8 @@
 """`python -m pipelines.bench` (`make bench`): environment and training throughput here.
 
 Measured in one run, printed as each part finishes: a full lap of lcbench/LaneChange-v0 at the
-default density with the fast traffic core, the same with the stock (highway-env) core, and
+default density with the fast traffic core, the same with the SUMO core (as many decisions as
+the fast core's line: `fast_decisions`) beside it, the same with the stock (highway-env) core, and
 stock highway-v0 with the same lanes, vehicle count and simulation frequency; then the ratios
 and where the comparison is unfair; then a short DQN training stage (TorchRL, a temp SQLite
 MLflow store) with its rates, per-update cost, time shares and the projected 100-episode paper
@@ -36,6 +37,9 @@ def run(c: BenchConfig, out=print) -> None:
     out(f"lcbench bench on {platform.machine()}, Python {platform.python_version()}, one process")
     fast = bench.lap_throughput("fast", c.seed, env, c.fast_decisions, c.p_change)
     out("\n".join(bench.format_result(fast)))
+    sumo = bench.lap_throughput("sumo", c.seed, env, c.fast_decisions, c.p_change)
+    out("\n".join(bench.format_result(sumo)))
+    out("\n".join(bench.format_sumo(fast, sumo)))
     stock = bench.lap_throughput("highway_env", c.seed, env, c.stock_decisions, c.p_change)
     out("\n".join(bench.format_result(stock)))
     highway = bench.highway_v0_throughput(bench.vehicles_count(env), c.highway_decisions, c.seed)

@@ -381,6 +381,16 @@ def test_make_laps_refuses_more_than_one_sumo_lap_per_process():
     laps.close()
 
 
+def test_the_bench_measures_a_sumo_lap():
+    from lcbench import bench
+
+    result = bench.lap_throughput("sumo", max_decisions=20)
+    assert result.decisions == 20 and result.sim_steps >= 20 * 15
+    assert result.name.endswith("traffic_core=sumo")
+    assert any("SUMO's own step" in note for note in result.notes)
+    assert not libsumo.isLoaded()
+
+
 def test_lane_bands_of_the_snapshot_are_the_shared_rule():
     env = make()
     env.reset(seed=2)
