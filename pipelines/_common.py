@@ -57,6 +57,9 @@ def quiet_dependencies() -> None:
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for noisy in ("torchrl", "mlflow", "alembic"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    # MLflow logs a store's SQL errors with their traceback before raising them; lcbench says
+    # what went wrong in one line (lcbench.tracking.store), so these stay out of the console
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
 
 
 class BadInput(Exception):
@@ -215,9 +218,13 @@ class PrepareTracking(Callback):
         (output_dir / STATUS_FILE).write_text(json.dumps(record) + "\n")
 
 
-def sweep_summary(prog: str) -> int:
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped by Ctrl-C
+
+
+def sweep_summary(prog: str, interrupted: bool = False) -> int:
     """Print which points of the sweep this process launched finished and which failed (with
-    the one-line reason and the point's log); the number failed, 0 when no sweep ran."""
+    the one-line reason and the point's log); the number failed, 0 when no sweep ran. After a
+    Ctrl-C (`interrupted`) it says so, and which points had finished by then."""
     sweep_dir = PrepareTracking.sweep_dir
     if sweep_dir is None:
         return 0
@@ -226,12 +233,20 @@ def sweep_summary(prog: str) -> int:
         key=lambda r: r["num"],
     )
     failed = [r for r in records if r["status"] != "COMPLETED"]
-    out = sys.stderr if failed else sys.stdout
-    told = (
-        f"{len(failed)} of {len(records)} points failed"
-        if failed
-        else f"all {len(records)} points finished"
-    )
+    out = sys.stderr if failed or interrupted else sys.stdout
+    if interrupted:
+        done = [f"#{r['num']} {r['point']}" for r in records if r["status"] == "COMPLETED"]
+        told = (
+            f"interrupted; {len(done)} point{'' if len(done) == 1 else 's'} finished before it"
+            f"{': ' + ', '.join(done) if done else ''}; the others did not finish (rerun the"
+            " same command: finished runs are skipped, interrupted ones resume)"
+        )
+    else:
+        told = (
+            f"{len(failed)} of {len(records)} points failed"
+            if failed
+            else f"all {len(records)} points finished"
+        )
     print(f"{prog}: sweep {sweep_dir}: {told}", file=out)
     for r in failed:
         reason = r.get("error", r["status"])
@@ -246,6 +261,12 @@ def summarized_sweep(prog: str) -> Iterator[None]:
     point failed (Hydra exits 1 already when it saw the failure; this also covers the rest)."""
     try:
         yield
+    except KeyboardInterrupt:  # Ctrl-C: what finished, then exit 130 without a traceback
+        if PrepareTracking.sweep_dir is None:
+            print(f"{prog}: interrupted", file=sys.stderr)
+        else:
+            sweep_summary(prog, interrupted=True)
+        sys.exit(EXIT_INTERRUPTED)
     except BaseException:
         sweep_summary(prog)
         raise

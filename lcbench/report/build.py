@@ -16,6 +16,7 @@ import pandas as pd
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
+from lcbench.config import check_name
 from lcbench.errors import ConfigError
 from lcbench.names import ABLATION_EXPERIMENT_TAG, METHODS, REPORT_STAGE, REWARDS, TAGS
 from lcbench.report import figures
@@ -94,6 +95,40 @@ def check_report_config(cfg: ReportConfig) -> None:
         cfg.train_episodes_in_figure,
         "must be >= 1",
     )
+    names = {
+        "experiment_name": [cfg.experiment_name] if cfg.experiment_name else [],
+        "mlflow_experiments": cfg.mlflow_experiments or [],
+        "paper_experiment": [cfg.paper_experiment],
+        "ablation_experiment": [cfg.ablation_experiment],
+        "ablation_fill_from": cfg.ablation_fill_from,
+        "report_mlflow_experiment": [cfg.report_mlflow_experiment],
+    }
+    for key, values in names.items():  # they name MLflow experiments, runs and folders
+        for value in values:
+            check_name(key, value)
+    check_out_dir(cfg.out_dir)
+
+
+PREVIOUS_REPORT = ("index.html", "paper_table.md")  # a folder holding these is a report's
+
+
+def _inside(path: Path, root: Path) -> bool:
+    return path == root or root in path.parents
+
+
+def check_out_dir(out_dir: str) -> None:
+    """Refuse an out_dir that is a file, or a folder outside the project that holds something
+    other than an earlier report (the report writes and overwrites files in it)."""
+    out = Path(out_dir).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out_dir={out_dir!r}: is a file, not a folder")
+    if _inside(out, REPO_ROOT.resolve()) or not out.exists():
+        return
+    if any(out.iterdir()) and not any((out / name).is_file() for name in PREVIOUS_REPORT):
+        raise ConfigError(
+            f"out_dir={out_dir!r}: a folder outside the project that is neither empty nor an"
+            " earlier report; the report would write into it: choose an empty folder"
+        )
 
 
 @dataclass
@@ -322,12 +357,27 @@ def _log_report_run(cfg: ReportConfig, uri: str, out_dir: Path, files: dict[str,
 
 
 def build_report(cfg: ReportConfig) -> ReportResult:
-    """Read MLflow, write every report file under cfg.out_dir, log them to a report run."""
+    """Read MLflow, write every report file under cfg.out_dir, log them to a report run. A
+    report that fails leaves no folder it made behind empty."""
+    check_out_dir(cfg.out_dir)
+    out = Path(cfg.out_dir)
+    if not _inside(out.expanduser().resolve(), REPO_ROOT.resolve()):
+        log.warning("writing the report outside the project, into %s", out.resolve())
+    made = [d for d in (out, out / "figures") if not d.exists()]
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    try:
+        return _build_report(cfg, out)
+    except BaseException:
+        for folder in reversed(made):
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        raise
+
+
+def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
     if cfg.experiment_name:
         name = cfg.experiment_name
         cfg = replace(cfg, paper_experiment=name, ablation_experiment=name)
-    out = Path(cfg.out_dir)
-    (out / "figures").mkdir(parents=True, exist_ok=True)
     files = {k: out / v for k, v in FILES.items()}
     data = load_runs(
         cfg.tracking_uri, mlflow_experiments=cfg.mlflow_experiments, progress=cfg.progress

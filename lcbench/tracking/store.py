@@ -48,7 +48,11 @@ class TrackingLost(TrackingError):
 
 class StoreRefused(TrackingError):
     """The store answered but refuses what was asked (read-only, full, no permission): retrying
-    cannot help."""
+    cannot help. `original` is the error it said it with."""
+
+    def __init__(self, message: str, original: BaseException | None = None) -> None:
+        super().__init__(message)
+        self.original = original
 
 
 # What requests/urllib3 say, somewhere in MLflow's message, when a server cannot be reached.
@@ -108,7 +112,8 @@ def refused_reason(exc: BaseException) -> str | None:
     """What the store refuses, if `exc` says a write (or a read) can never succeed, else None."""
     for e in _chain(exc):
         if isinstance(e, OSError) and e.errno in REFUSED_ERRNOS:
-            return f"{REFUSED_ERRNOS[e.errno]} ({first_line(e)})"
+            where = f": {e.filename}" if e.filename else ""
+            return f"{REFUSED_ERRNOS[e.errno]} ({os.strerror(e.errno)}{where})"
     text = " ".join(str(e) for e in _chain(exc))
     for needle, reason in REFUSED:
         if needle in text:
@@ -139,8 +144,8 @@ def retry(fn: Callable[..., T], *args: Any, attempts: int = 8, **kwargs: Any) ->
             if not locked or attempt == attempts - 1:
                 if not locked:
                     refused = refused_reason(exc)
-                    if refused is not None:
-                        raise StoreRefused(f"tracking store {refused}") from exc
+                    if refused is not None:  # one line: the SQL and its traceback stay out
+                        raise StoreRefused(f"tracking store {refused}", exc) from None
                     reason = unreachable_reason(exc)
                     if reason is not None:
                         raise TrackingLost(f"tracking server stopped answering ({reason})") from exc
@@ -200,6 +205,14 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _remove_stale(path: Path) -> None:
+    """The temporary files (and their journals) of creators killed before their rename."""
+    for stale in path.parent.glob(f".{path.name}.creating-*"):
+        pid = re.match(r".*\.creating-(\d+)", stale.name)
+        if pid and not _pid_alive(int(pid.group(1))):
+            stale.unlink(missing_ok=True)
+
+
 def _create_sqlite_store(path: Path, uri: str) -> None:
     """Build the schema in a temporary file beside `path` and rename it into place; the
     directory lock makes concurrent first runs take turns (the second finds the store made)."""
@@ -208,10 +221,7 @@ def _create_sqlite_store(path: Path, uri: str) -> None:
     with _directory_lock(path.parent):
         if path.exists() and path.stat().st_size > 0 and _tables(path):
             return  # another process made it while we waited for the lock
-        for stale in path.parent.glob(f".{path.name}.creating-*"):  # left by a killed creator
-            pid = stale.name.rsplit("-", 1)[-1]
-            if pid.isdigit() and not _pid_alive(int(pid)):
-                stale.unlink(missing_ok=True)
+        _remove_stale(path)
         tmp = _creating_name(path, os.getpid())
         tmp.unlink(missing_ok=True)
         tmp.touch()  # a directory that cannot be written fails here, at once
@@ -248,6 +258,9 @@ def _prepare_sqlite(path: Path, uri: str) -> None:
     a database of something else (MLflow would add its tables to it silently)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tables = _tables(path) if path.exists() and path.stat().st_size > 0 else set()
+    if tables:
+        with contextlib.suppress(OSError):  # a read-only directory keeps what it has
+            _remove_stale(path)
     if not tables:
         _create_sqlite_store(path, uri)
     elif "alembic_version" not in tables and tables & MLFLOW_TABLES:
@@ -291,7 +304,7 @@ def connect(uri: str) -> MlflowClient:
         retry(client.search_experiments, max_results=1)
     except TrackingError as exc:
         if isinstance(exc, StoreRefused):
-            raise TrackingError(_refused_message(uri, exc.__cause__ or exc)) from None
+            raise TrackingError(_refused_message(uri, exc.original or exc)) from None
         raise
     except Exception as exc:
         raise TrackingError(_refused_message(uri, exc)) from None
@@ -305,8 +318,26 @@ def artifact_root(uri: str) -> str | None:
     return None
 
 
+def check_experiment_name(name: str) -> None:
+    """An experiment's name becomes a folder of the artifact store: no separators, no '..'."""
+    if (
+        not isinstance(name, str)
+        or not name
+        or len(name) > 100
+        or "/" in name
+        or "\\" in name
+        or ".." in name
+        or name.startswith(".")
+    ):
+        raise TrackingError(
+            f"experiment name {name!r} cannot be a folder of the artifact store: no path"
+            " separators, no '..', at most 100 characters"
+        )
+
+
 def ensure_experiment(client: MlflowClient, name: str, uri: str) -> str:
     """The experiment's id, creating it once; a parallel creator winning the race is fine."""
+    check_experiment_name(name)
     exp = retry(client.get_experiment_by_name, name)
     if exp is not None:
         return exp.experiment_id
