@@ -1,0 +1,134 @@
+"""Issue 15's small ones: names that would become paths, the report's output folder, a failed
+report's leftovers, Hydra's errors as one line, and Ctrl-C in a sweep."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import pytest
+from conftest import REPO
+
+import pipelines.report
+from lcbench import tracking
+from lcbench.errors import ConfigError
+from lcbench.report.build import ReportConfig, build_report, check_report_config
+
+
+@pytest.mark.parametrize("name", ["../../../../outside", "a/b", "..", ".hidden", "x" * 101])
+def test_an_experiment_name_that_would_be_a_path_is_refused(tmp_path, name):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = tracking.connect(uri)
+    with pytest.raises(tracking.TrackingError, match="cannot be a folder of the artifact store"):
+        tracking.ensure_experiment(client, name, uri)
+    assert [e.name for e in client.search_experiments()] == ["Default"]
+    assert not (tmp_path / "mlartifacts").exists()
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "paper_experiment",
+        "ablation_experiment",
+        "report_mlflow_experiment",
+        "experiment_name",
+        "mlflow_experiments",
+        "ablation_fill_from",
+    ],
+)
+def test_the_reports_experiment_names_are_checked(key):
+    value = ["../up"] if key in ("mlflow_experiments", "ablation_fill_from") else "../up"
+    with pytest.raises(ConfigError, match=f"^{key}='../up': expected a name"):
+        check_report_config(replace(ReportConfig(), **{key: value}))
+
+
+def test_the_reports_out_dir(tmp_path, caplog):
+    a_file = tmp_path / "file.txt"
+    a_file.write_text("mine")
+    with pytest.raises(ConfigError, match="is a file, not a folder"):
+        check_report_config(ReportConfig(out_dir=str(a_file)))
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    (foreign / "holiday.jpg").write_bytes(b"\xff\xd8")
+    with pytest.raises(ConfigError, match="neither empty nor an earlier report"):
+        check_report_config(ReportConfig(out_dir=str(foreign)))
+    earlier = tmp_path / "old_report"
+    earlier.mkdir()
+    (earlier / "index.html").write_text("<html></html>")
+    check_report_config(ReportConfig(out_dir=str(earlier)))  # an earlier report: rewritten
+    check_report_config(ReportConfig(out_dir=str(tmp_path / "new")))  # not there yet
+    check_report_config(ReportConfig(out_dir=str(REPO / "reports")))  # inside the project
+
+
+def test_a_failed_report_leaves_no_empty_folders(tmp_path, caplog):
+    """The store is an unrelated SQLite file (refused): the report fails after making its
+    output folders, and takes them away again; it warned first that it writes outside."""
+    db = tmp_path / "other.db"
+    with sqlite3.connect(db) as con:
+        con.execute("create table notes (text)")
+    out = tmp_path / "report"
+    cfg = ReportConfig(tracking_uri=f"sqlite:///{db}", out_dir=str(out), progress=False)
+    with caplog.at_level(logging.WARNING, logger="lcbench.report"):
+        with pytest.raises(tracking.TrackingError, match="without MLflow's schema"):
+            build_report(cfg)
+    assert not out.exists()
+    assert any("outside the project" in r.getMessage() for r in caplog.records)
+    with sqlite3.connect(db) as con:  # and MLflow added nothing to the file
+        tables = {r[0] for r in con.execute("select name from sqlite_master")}
+    assert tables == {"notes"}
+
+
+def test_a_bad_report_key_is_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["lcbench-report", "foo=1"])
+    with pytest.raises(SystemExit) as exit_:
+        pipelines.report.main()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(lines) == 1, lines
+    assert lines[0].startswith("lcbench-report: error: ") and "foo" in lines[0]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_ctrl_c_in_a_sweep_says_it_was_interrupted_and_exits_130(tmp_path, spawn):
+    sweep = tmp_path / "sweep"
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.train",
+            "--multirun",
+            "method=keep_lane,mobil",
+            "env=smoke",
+            "test.episodes=4",
+            "progress=false",
+            "hydra.launcher.n_jobs=1",
+            f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+    )
+    deadline = time.monotonic() + 400
+    while not list(sweep.rglob(".lcbench_status.json")) and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert proc.poll() is None, "the sweep ended before the second point"
+    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: the terminal signals the whole group
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr + stdout, stderr[-3000:]
+    assert "all 2 points finished" not in stderr + stdout
+    summary = [line for line in stderr.splitlines() if line.startswith("lcbench-train: sweep")]
+    assert len(summary) == 1, stderr[-3000:]
+    assert "interrupted; 1 point finished before it: #0 " in summary[0]
+    finished = summary[0].split("#0 ", 1)[1].split(";", 1)[0]
+    assert "method=keep_lane" in finished and "mobil" not in finished
