@@ -141,6 +141,22 @@ def test_a_run_taken_over_is_given_up_without_another_write(store, other_process
     assert client.get_run(run.run_id).info.status == "RUNNING"
 
 
+def test_a_heartbeat_refreshes_the_lease_until_it_is_taken_over(store, other_process):
+    """What the heartbeat thread does every LCBENCH_LEASE_HEARTBEAT_S."""
+    client, exp_id = store
+    identity = {"lcbench.config_hash": "b", "lcbench.stage": "train"}
+    run = tracking.start_owned_run(client, exp_id, "mine", identity, identity)
+    client.set_tag(run.run_id, HEARTBEAT_TAG, "1000")  # long ago
+    run.lease.beat()
+    beat = float(client.get_run(run.run_id).data.tags[HEARTBEAT_TAG])
+    assert time.time() - beat < 60
+    client.set_tag(run.run_id, OWNER_TAG, other_process)
+    with pytest.raises(tracking.LeaseLost):
+        run.lease.beat()
+    assert client.get_run(run.run_id).data.tags[HEARTBEAT_TAG] == str(int(beat))  # no write
+    assert run.lease not in lease._HEART.leases
+
+
 def test_a_seed_driven_elsewhere_is_skipped_and_the_others_train(store, other_process):
     client, exp_id = store
     cfgs = [small(0), small(1)]

@@ -91,7 +91,8 @@ HOSTILE = [
 def hostile_override(draw) -> tuple[str, str]:
     key = draw(st.sampled_from(sorted(KEYS)))
     kind, low, high, open_low, is_int = KEYS[key]
-    bad = draw(st.sampled_from(HOSTILE + _outside(low, high, open_low, is_int)))
+    hostile = [v for v in HOSTILE if not (kind == "pair" and v == "[1,2]")]  # a good pair
+    bad = draw(st.sampled_from(hostile + _outside(low, high, open_low, is_int)))
     if is_int and kind == "number":
         bad = draw(st.sampled_from([bad, 1.5, 2.0**70, float(int(high) + 1)]))
     if kind == "pair":

@@ -274,7 +274,6 @@ def _prepare_sqlite(path: Path, uri: str) -> None:
             f"tracking store {uri} is an SQLite database without MLflow's schema (tables: "
             f"{shown}); refusing to add MLflow's tables to it: point tracking.uri elsewhere"
         )
-    _probe_write(path)
 
 
 def _refused_message(uri: str, exc: BaseException) -> str:
@@ -288,7 +287,7 @@ def connect(uri: str) -> MlflowClient:
     """A client for the store at `uri`, checked to answer; TrackingError if it does not.
 
     A new SQLite store is created here (whole: see `_create_sqlite_store`); an existing one is
-    checked to be MLflow's and writable."""
+    checked to be MLflow's (`ensure_experiment` checks that it takes writes)."""
     if uri.startswith(("http://", "https://")):
         try:
             with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=5) as response:
@@ -335,9 +334,24 @@ def check_experiment_name(name: str) -> None:
         )
 
 
+def check_writable(uri: str) -> None:
+    """For an SQLite store: a one-line TrackingError now if it cannot take writes (read-only
+    file or file system), rather than at the first run's first write."""
+    path = sqlite_path(uri)
+    if path is None or not path.exists():
+        return
+    try:
+        _probe_write(path)
+    except Exception as exc:
+        raise TrackingError(_refused_message(uri, exc)) from None
+
+
 def ensure_experiment(client: MlflowClient, name: str, uri: str) -> str:
-    """The experiment's id, creating it once; a parallel creator winning the race is fine."""
+    """The experiment's id, creating it once; a parallel creator winning the race is fine.
+    Called by whoever is about to write into the experiment, so the store is checked to take
+    writes first (reading a read-only store, e.g. for a report, needs only `connect`)."""
     check_experiment_name(name)
+    check_writable(uri)
     exp = retry(client.get_experiment_by_name, name)
     if exp is not None:
         return exp.experiment_id
