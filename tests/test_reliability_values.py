@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import pipelines.train
-from lcbench.config import Config
+from lcbench.config import MAX_SEED, Config
 
 BASE = ["env=smoke", "method=keep_lane", "test.episodes=1", "progress=false"]
 
@@ -39,7 +39,7 @@ def numeric_keys(obj=None, prefix: str = "") -> dict[str, tuple]:
     return keys
 
 
-KEYS = numeric_keys()
+KEYS = {**numeric_keys(), "seeds": ("list", 0, MAX_SEED, False, True)}  # a list of seeds
 
 
 def test_the_walk_finds_the_keys_of_every_part():
@@ -98,6 +98,10 @@ def hostile_override(draw) -> tuple[str, str]:
     if kind == "pair":
         ok = low + (high - low) / 2
         bad = f"[{_text(bad)},{_text(ok)}]" if draw(st.booleans()) else _text(bad)
+    if kind == "list" and bad not in ("null", "[1,2]"):
+        bad = f"[1,{_text(bad)}]" if draw(st.booleans()) else _text(bad)
+    if kind == "list" and bad == "[1,2]":  # two good seeds
+        bad = "[1,1]"
     return key, _text(bad) if not isinstance(bad, str) else bad
 
 
