@@ -4,8 +4,8 @@
 # variants themselves (pipelines/schema.py).
 defaults:
   - lcbench_schema
+  - reward: paper           # before env, so that an env preset can override it
   - env: udacity
-  - reward: paper
   - rules: "off"
   - agent: dqn_paper
   - method: dqn

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from lcbench.checks import check_fields, choice, fail, number
 from lcbench.env.config import EnvConfig, check_env_config
 from lcbench.errors import ConfigError
-from lcbench.names import METHODS
+from lcbench.names import METHODS, NETWORKS
 
 EPSILON_SCHEDULES = ("report", "staged")
 MAX_SEED = 2**32 - 1
@@ -48,7 +48,8 @@ class AgentConfig:
     update_batch: int | None = None  # transitions per step; None: batch_size / updates
     two_memories: bool = True
     memory_size: int = number(20_000, 1, 10_000_000, doc="transitions per memory")
-    target_update_every: int = number(10, 1, 1_000_000, doc="updates between target copies")
+    target_update_every: int = number(10, 1, 1_000_000, doc="rounds between target copies")
+    network: str = choice("paper", NETWORKS)  # keras_as_run: as the published code built it
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
 
 

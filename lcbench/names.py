@@ -19,6 +19,7 @@ METHOD_LABELS = {
     "mobil": "MOBIL",
 }
 REWARDS = tuple(REWARD_VARIANTS)
+NETWORKS = ("paper", "keras_as_run")  # the Q-network as the report has it, as Keras built it
 STAGES = ("train", "test")
 
 # ----------------------------------------------------------------------------- tags

@@ -45,8 +45,9 @@ def row(t: Transitions, k: int) -> Transitions:
     return Transitions(**{f: getattr(t, f)[k : k + 1] for f in t.__dataclass_fields__})
 
 
-def test_the_loss_is_torchrls_dqn_loss_on_the_same_network_and_batch():
-    learner = DQNLearner(AgentConfig(memory_size=100), seeds=[3])
+@pytest.mark.parametrize("network", ["paper", "keras_as_run"])
+def test_the_loss_is_torchrls_dqn_loss_on_the_same_network_and_batch(network):
+    learner = DQNLearner(AgentConfig(memory_size=100, network=network), seeds=[3])
     draw = stream(1)
     for _ in range(40):
         learner.store(draw(), [0])
@@ -115,11 +116,12 @@ def test_an_agent_left_out_of_a_step_is_untouched():
     assert torch.equal(learner.adam.exp_avg_sq[1], before["v"])
 
 
-def test_an_agent_does_not_depend_on_which_agents_share_its_process():
+@pytest.mark.parametrize("network", ["paper", "keras_as_run"])
+def test_an_agent_does_not_depend_on_which_agents_share_its_process(network):
     """Seed 5 alone and seed 5 beside seeds 4 and 6, fed the same transitions while the
     others see other data and sit out different steps: the same losses and weights, bitwise."""
-    alone = DQNLearner(AgentConfig(memory_size=200), seeds=[5])
-    shared = DQNLearner(AgentConfig(memory_size=200), seeds=[4, 5, 6])
+    cfg = AgentConfig(memory_size=200, network=network)
+    alone, shared = DQNLearner(cfg, seeds=[5]), DQNLearner(cfg, seeds=[4, 5, 6])
     draw = stream(3, seed=1)
     pattern = ([0, 1, 2], [1], [1, 2], [0, 1])
     for step in range(80):

@@ -12,14 +12,30 @@ from lcbench.agents.network import (
     StackedQNet,
     _RowWindows,
     make_actor,
+    network_of,
     stacked_forward,
 )
+from lcbench.agents.policies import greedy_policy
 
 
 def plain_forward(net: LaneChangeQNet, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
     """The network written with torch's own convolutions on the module's weights."""
     h = net.conv(grid[:, None])  # Conv2d, ReLU, ..., Flatten
     return net.head(torch.cat([h, ego], dim=-1))
+
+
+def keras_forward(net: LaneChangeQNet, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    """The published code's network with torch's convolutions: conv1 channels_first, conv2 and
+    conv3 channels_last (their input is conv1's (64, 42, 2) read as 64 x 42 x 2 channels),
+    flattened in Keras' (row, column, channel) order."""
+    conv1, conv2, conv3 = (m for m in net.conv if isinstance(m, torch.nn.Conv2d))
+    h = torch.relu(conv1(grid[:, None]))  # b, 64, 42, 2 (channels_first)
+    h = torch.relu(conv2(h.permute(0, 3, 1, 2)))  # NCHW of the (64, 42) image of 2 channels
+    h = torch.relu(conv3(h))  # b, 3, 61, 41
+    assert h.shape[1:] == (3, 61, 41)
+    flat = h.permute(0, 2, 3, 1).reshape(len(grid), -1)
+    assert flat.shape[1] == 7503
+    return net.head(torch.cat([flat, ego], dim=-1))
 
 
 def test_network_has_the_paper_layer_shapes():
@@ -52,6 +68,41 @@ def test_the_unfolded_network_equals_torch_convolutions_forward_and_backward(bat
         strict=True,
     ):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("batch", [1, 8])
+def test_the_keras_network_is_the_published_codes_forward_and_backward(batch):
+    net = LaneChangeQNet("keras_as_run")
+    assert tuple(net.conv[2].weight.shape) == (64, 2, 4, 2)
+    assert net.head[0].in_features == 7503 + 3
+    assert all(not b.any() for name, b in net.named_parameters() if name.endswith("bias"))
+    grid, ego = torch.rand(batch, 45, 3) * 2 - 1, torch.rand(batch, 3)
+    ours, theirs = net(grid, ego), keras_forward(net, grid, ego)
+    torch.testing.assert_close(ours, theirs)
+    params = list(net.parameters())
+    for a, b in zip(
+        torch.autograd.grad(ours.square().sum(), params),
+        torch.autograd.grad(theirs.square().sum(), params),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b)
+
+
+def test_k_keras_networks_stack_and_export_and_the_policy_knows_them():
+    torch.set_num_threads(1)
+    nets = [LaneChangeQNet("keras_as_run") for _ in range(2)]
+    stacked = StackedQNet.from_nets(nets)
+    grid, ego = torch.rand(2, 3, 45, 3), torch.rand(2, 3, 3)
+    q = stacked(grid, ego)
+    for k, net in enumerate(nets):
+        assert torch.equal(q[k], net(grid[k], ego[k]))
+        assert torch.equal(stacked.to_net(k).head[0].weight, net.head[0].weight)
+    state = make_actor(stacked.to_net(1)).state_dict()
+    assert network_of(state) == "keras_as_run"
+    assert network_of(make_actor().state_dict()) == "paper"
+    act = greedy_policy(state)
+    obs = {"grid": grid[1, 0].numpy(), "ego": ego[1, 0].numpy()}
+    assert act(obs) == int(q[1, 0].argmax())
 
 
 def test_row_windows_and_their_backward_equal_autograds():

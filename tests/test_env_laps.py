@@ -39,7 +39,21 @@ def drive(laps, episodes=2, sit_out=None):
     return trace
 
 
-@pytest.mark.parametrize("config", [{}, {"rules": {"enabled": True}, "traffic_density": 25.0}])
+CODE_WORLD = {  # every option of the published code's world the fast core has
+    "ego_speed_rule": "original_code",
+    "traffic_sees_ego": False,
+    "struck_cars_stay": True,
+    "collision_shape": "box",
+    "rules": {"enabled": True, "check": "both"},
+    "traffic_density": 25.0,
+}
+
+
+@pytest.mark.parametrize(
+    "config",
+    [{}, {"rules": {"enabled": True}, "traffic_density": 25.0}, CODE_WORLD],
+    ids=["default", "rules", "code_world"],
+)
 def test_joint_laps_are_each_the_lap_alone(config):
     cfg = EnvConfig.from_dict({"lap_length_m": 900.0, **config})
     alone = drive(LoopedLaps(cfg, SEEDS, "train"))
@@ -61,3 +75,25 @@ def test_the_fast_core_gets_joint_laps_and_the_others_looped_envs():
     assert isinstance(make_laps(EnvConfig(), SEEDS, "train"), FastLapsEnv)
     stock = make_laps(EnvConfig(traffic_core="highway_env"), SEEDS, "train")
     assert type(stock) is LoopedLaps
+
+
+def test_laps_crashing_in_the_same_step_are_each_resolved_as_alone():
+    """Every lap has an overlapping pair ahead of its ego: all crash in the first step, and
+    resolving lap 0 (its cars leave and re-enter as new rows) must not disturb laps 1 and 2."""
+    cfg = EnvConfig.from_dict({"lap_length_m": 900.0})
+    results = []
+    for laps in (LoopedLaps(cfg, SEEDS, "train"), FastLapsEnv(cfg, SEEDS, "train")):
+        for k, env in enumerate(laps.envs):
+            laps.reset(k, 0)
+            x = float(env.vehicle.position[0])
+            pair = [(x + 40.0 + 3.0 * i, 0, 15.0, 15.0) for i in range(2)]
+            env.traffic.place(pair + [(x + 20.0 * k - 30.0, 2, 20.0, 20.0)])
+        steps = laps.step([0, 0, 0])
+        snaps = [env.traffic.snapshot() for env in laps.envs]
+        results.append(
+            [
+                (s[-1], snap.x.tobytes(), snap.lane.tobytes())
+                for s, snap in zip(steps, snaps, strict=True)
+            ]
+        )
+    assert results[1] == results[0]

@@ -464,8 +464,8 @@ def test_an_overlapping_pair_is_reported_once_at_its_midpoint(core_cls):
     assert core.step(DT).traffic_collision_x == []
 
 
-def _env_run(core: str, decisions: int, density: float | None, render: bool = False):
-    config = {"traffic_core": core, "lap_length_m": 1500.0}
+def _env_run(core: str, decisions: int, density: float | None, render=False, world=None):
+    config = {"traffic_core": core, "lap_length_m": 1500.0, **(world or {})}
     if density is not None:
         config["traffic_density"] = density
     env = LaneChangeEnv(config=config, render_mode="rgb_array" if render else None)
@@ -506,3 +506,23 @@ def test_env_with_fast_core_matches_the_stock_core(density, decisions):
     if density == 50.0:  # crowded: the cores meet collisions and vehicles that find no room
         assert fast[-1][2]["episode_collisions"] > 0
         assert env.traffic.count < env.traffic.params.vehicles_count
+
+
+def test_the_code_world_options_both_cores_have_agree():
+    """The published code's speed rule, wrecks that stay and the gap rule (with the trajectory
+    filter) on either core, in crowded traffic where cars crash and stay."""
+    world = {
+        "ego_speed_rule": "original_code",
+        "struck_cars_stay": True,
+        "rules": {"enabled": True, "check": "both"},
+    }
+    _, stock, _ = _env_run("highway_env", 30, 40.0, world=world)
+    _, fast, _ = _env_run("fast", 30, 40.0, world=world)
+    assert len(fast) == len(stock)
+    for (obs_s, rew_s, info_s), (obs_f, rew_f, info_f) in zip(stock, fast, strict=True):
+        np.testing.assert_allclose(obs_f["grid"], obs_s["grid"], atol=1e-6)
+        assert rew_f == pytest.approx(rew_s, abs=1e-6)
+        for key in ("collisions", "chain_collisions", "lane_changed", "lane", "rule_vetoed"):
+            assert info_f[key] == info_s[key]
+        assert info_f["distance_m"] == pytest.approx(info_s["distance_m"], abs=1e-6)
+    assert sum(info["rule_vetoed"] for _, _, info in fast) > 0

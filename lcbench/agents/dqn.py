@@ -52,11 +52,12 @@ def stream_seed(seed: int, stream: str) -> int:
     return int.from_bytes(digest[:8], "little") & (2**63 - 1)
 
 
-def _init_net(seed: int) -> LaneChangeQNet:
-    """The network of the agent with this seed, initialised as torch does, from the seed."""
+def _init_net(seed: int, network: str) -> LaneChangeQNet:
+    """The network of the agent with this seed, initialised from the seed (as torch does, or
+    as Keras does for the Keras network)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return LaneChangeQNet()
+        return LaneChangeQNet(network)
 
 
 class DQNLearner:
@@ -65,8 +66,8 @@ class DQNLearner:
     def __init__(self, cfg: AgentConfig, seeds: list[int]) -> None:
         self.cfg, self.seeds = cfg, list(seeds)
         k = len(self.seeds)
-        self.online = StackedQNet.from_nets([_init_net(s) for s in self.seeds])
-        self.target = StackedQNet(self.online.flat.clone(), requires_grad=False)
+        self.online = StackedQNet.from_nets([_init_net(s, cfg.network) for s in self.seeds])
+        self.target = StackedQNet(self.online.flat.clone(), False, cfg.network)
         self.adam = StackedAdam(self.online.flat, cfg.lr)
         self.memory = StackedMemory(k, cfg.memory_size, cfg.batch_size, cfg.two_memories)
         self.explore_rng = [torch.Generator().manual_seed(stream_seed(s, "explore")) for s in seeds]

@@ -20,66 +20,94 @@ from torch import nn
 from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 
+from lcbench.names import NETWORKS
+
 GRID_SHAPE = (45, 3)
 N_ACTIONS = 3
 CONV_OUT = 3 * (GRID_SHAPE[0] - 6) * (GRID_SHAPE[1] - 2)  # 3 x 39 x 1 = 117
+# As Keras built it (docs/paper.md): only conv1 is channels_first, so conv2 and conv3 read its
+# (64, 42, 2) output as a 64 x 42 image of 2 channels: 61 x 41 x 64, then 61 x 41 x 3.
+KERAS_IMAGE = (64 - 3, (GRID_SHAPE[0] - 3) - 1)  # 61 x 41
+KERAS_CONV_OUT = 3 * KERAS_IMAGE[0] * KERAS_IMAGE[1]  # 7,503
 
 
 class LaneChangeQNet(nn.Module):
-    """Convolutions over the 1 x 45 x 3 grid, the 3-vector joined after them, 256-64-3 head."""
+    """Convolutions over the 1 x 45 x 3 grid, the 3-vector joined after them, 256-64-3 head.
 
-    def __init__(self) -> None:
+    `network="paper"` is the report's network; `"keras_as_run"` the published code's (conv2
+    over 2 input channels, a 7,503-wide flatten, Keras' glorot-uniform weights and zero biases).
+    The parameter names are the same; the shapes of conv.2 and head.0 differ.
+    """
+
+    def __init__(self, network: str = "paper") -> None:
         super().__init__()
+        if network not in NETWORKS:
+            raise ValueError(f"network {network!r} is not one of {NETWORKS}")
+        self.network = network
+        keras = network == "keras_as_run"
         self.conv = nn.Sequential(
             nn.Conv2d(1, 64, (4, 2)),
             nn.ReLU(),
-            nn.Conv2d(64, 64, (4, 2)),
+            nn.Conv2d(2 if keras else 64, 64, (4, 2)),
             nn.ReLU(),
             nn.Conv2d(64, 3, (1, 1)),
             nn.ReLU(),
             nn.Flatten(),
         )
         self.head = nn.Sequential(
-            nn.Linear(CONV_OUT + 3, 256),
+            nn.Linear((KERAS_CONV_OUT if keras else CONV_OUT) + 3, 256),
             nn.ReLU(),
             nn.Linear(256, 64),
             nn.ReLU(),
             nn.Linear(64, N_ACTIONS),
         )
+        if keras:
+            for name, param in self.named_parameters():
+                if name.endswith("bias"):
+                    nn.init.zeros_(param)
+                else:
+                    nn.init.xavier_uniform_(param)
 
     def forward(self, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         batch = grid.shape[:-2]
         stacked = {name: p.unsqueeze(0) for name, p in stacked_params(self).items()}
-        q = stacked_forward(stacked, grid.reshape(1, -1, *GRID_SHAPE), ego.reshape(1, -1, 3))
+        grid, ego = grid.reshape(1, -1, *GRID_SHAPE), ego.reshape(1, -1, 3)
+        q = stacked_forward(stacked, grid, ego, self.network)
         return q.reshape(*batch, N_ACTIONS)
 
 
-# The stacked layout of each parameter: (name in LaneChangeQNet, shape in the stacked forward).
-# conv2's windows are ordered (kh, kw, channel), so its weight is permuted to that order.
-LAYOUT = (
-    ("conv.0.weight", (64, 8)),
-    ("conv.0.bias", (64,)),
-    ("conv.2.weight", (64, 512)),
-    ("conv.2.bias", (64,)),
-    ("conv.4.weight", (3, 64)),
-    ("conv.4.bias", (3,)),
-    ("head.0.weight", (256, CONV_OUT + 3)),
-    ("head.0.bias", (256,)),
-    ("head.2.weight", (64, 256)),
-    ("head.2.bias", (64,)),
-    ("head.4.weight", (N_ACTIONS, 64)),
-    ("head.4.bias", (N_ACTIONS,)),
-)
+def layout(network: str = "paper") -> tuple[tuple[str, tuple[int, ...]], ...]:
+    """Each parameter's name in LaneChangeQNet and shape in the stacked forward. The paper's
+    conv2 windows are ordered (kh, kw, channel), so its weight is permuted to that order; the
+    Keras conv2 windows are (channel, kh, kw), torch's own order."""
+    keras = network == "keras_as_run"
+    return (
+        ("conv.0.weight", (64, 8)),
+        ("conv.0.bias", (64,)),
+        ("conv.2.weight", (64, 16 if keras else 512)),
+        ("conv.2.bias", (64,)),
+        ("conv.4.weight", (3, 64)),
+        ("conv.4.bias", (3,)),
+        ("head.0.weight", (256, (KERAS_CONV_OUT if keras else CONV_OUT) + 3)),
+        ("head.0.bias", (256,)),
+        ("head.2.weight", (64, 256)),
+        ("head.2.bias", (64,)),
+        ("head.4.weight", (N_ACTIONS, 64)),
+        ("head.4.bias", (N_ACTIONS,)),
+    )
 
 
-def _to_stacked(name: str, value: torch.Tensor) -> torch.Tensor:
-    if name == "conv.2.weight":  # (out, c, kh, kw) -> (out, kh, kw, c)
+LAYOUT = layout("paper")
+
+
+def _to_stacked(name: str, value: torch.Tensor, network: str) -> torch.Tensor:
+    if name == "conv.2.weight" and network == "paper":  # (out, c, kh, kw) -> (out, kh, kw, c)
         value = value.permute(0, 2, 3, 1)
-    return value.reshape(dict(LAYOUT)[name])
+    return value.reshape(dict(layout(network))[name])
 
 
-def _from_stacked(name: str, value: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    if name == "conv.2.weight":
+def _from_stacked(name: str, value: torch.Tensor, like: torch.Tensor, network: str):
+    if name == "conv.2.weight" and network == "paper":
         out, c, kh, kw = like.shape
         return value.reshape(out, kh, kw, c).permute(0, 3, 1, 2).contiguous()
     return value.reshape(like.shape)
@@ -94,7 +122,17 @@ def _tensor(net: nn.Module, name: str) -> torch.Tensor:
 
 def stacked_params(net: LaneChangeQNet) -> dict[str, torch.Tensor]:
     """The module's weights in the stacked forward's layout (views where possible)."""
-    return {name: _to_stacked(name, _tensor(net, name)) for name, _ in LAYOUT}
+    return {
+        name: _to_stacked(name, _tensor(net, name), net.network) for name, _ in layout(net.network)
+    }
+
+
+def network_of(state: dict[str, torch.Tensor]) -> str:
+    """Which network a state dict (of the module or of its actor) holds, from head.0's width."""
+    for name, value in state.items():
+        if name.endswith("head.0.weight"):
+            return "keras_as_run" if value.shape[1] == KERAS_CONV_OUT + 3 else "paper"
+    raise ValueError("not a LaneChangeQNet state: no head.0.weight")
 
 
 class _RowWindows(torch.autograd.Function):
@@ -122,19 +160,29 @@ def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
 
-def stacked_forward(p: dict[str, torch.Tensor], grid: torch.Tensor, ego: torch.Tensor):
+def stacked_forward(
+    p: dict[str, torch.Tensor], grid: torch.Tensor, ego: torch.Tensor, network="paper"
+):
     """Q-values (K, B, 3) of K agents' networks, agent k on its own batch grid[k], ego[k].
 
-    `p` maps LAYOUT's names to tensors with a leading agent dimension K.
+    `p` maps the layout's names to tensors with a leading agent dimension K.
     """
     k, b = grid.shape[:2]
     rows = GRID_SHAPE[0]
     windows = grid.reshape(k * b, *GRID_SHAPE).unfold(1, 4, 1).unfold(2, 2, 1)  # kb,42,2,4,2
     h = F.relu(_linear(windows.reshape(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0")))
-    h = _RowWindows.apply(h.reshape(k * b, rows - 3, 128)).view(k, b * (rows - 6), 512)
-    h = F.relu(_linear(h, *_pair(p, "conv.2")))
-    h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*39, 3
-    h = h.reshape(k, b, rows - 6, 3).transpose(2, 3).reshape(k, b, CONV_OUT)  # channel-major
+    if network == "keras_as_run":  # conv1's (channel, row, column) read as (row, column, channel)
+        image = h.view(k * b, rows - 3, 2, 64).permute(0, 3, 1, 2)  # kb, 64, 42, 2
+        windows = image.unfold(1, 4, 1).unfold(2, 2, 1)  # kb, 61, 41, 2, 4, 2
+        h = windows.reshape(k, b * KERAS_IMAGE[0] * KERAS_IMAGE[1], 16)
+        h = F.relu(_linear(h, *_pair(p, "conv.2")))
+        h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*61*41, 3
+        h = h.reshape(k, b, KERAS_CONV_OUT)  # channels_last flatten: (row, column, channel)
+    else:
+        h = _RowWindows.apply(h.reshape(k * b, rows - 3, 128)).view(k, b * (rows - 6), 512)
+        h = F.relu(_linear(h, *_pair(p, "conv.2")))
+        h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*39, 3
+        h = h.reshape(k, b, rows - 6, 3).transpose(2, 3).reshape(k, b, CONV_OUT)  # channel-major
     h = torch.cat([h, ego], dim=-1)
     h = F.relu(_linear(h, *_pair(p, "head.0")))
     h = F.relu(_linear(h, *_pair(p, "head.2")))
@@ -145,7 +193,11 @@ def _pair(p: dict[str, torch.Tensor], layer: str) -> tuple[torch.Tensor, torch.T
     return p[f"{layer}.weight"], p[f"{layer}.bias"]
 
 
-PARAMETERS = sum(math.prod(shape) for _, shape in LAYOUT)
+def parameters(network: str = "paper") -> int:
+    return sum(math.prod(shape) for _, shape in layout(network))
+
+
+PARAMETERS = parameters("paper")
 
 
 class StackedQNet:
@@ -155,11 +207,11 @@ class StackedQNet:
     the views are leaves that autograd differentiates.
     """
 
-    def __init__(self, flat: torch.Tensor, requires_grad: bool = True) -> None:
-        self.flat = flat
+    def __init__(self, flat: torch.Tensor, requires_grad: bool = True, network="paper") -> None:
+        self.flat, self.network = flat, network
         self.params: dict[str, torch.Tensor] = {}
         offset = 0
-        for name, shape in LAYOUT:
+        for name, shape in layout(network):
             size = math.prod(shape)
             view = flat[:, offset : offset + size].view(flat.shape[0], *shape)
             self.params[name] = view.requires_grad_(requires_grad)
@@ -171,7 +223,7 @@ class StackedQNet:
             rows = [
                 torch.cat([v.reshape(-1) for v in stacked_params(net).values()]) for net in nets
             ]
-        return cls(torch.stack(rows), requires_grad)
+        return cls(torch.stack(rows), requires_grad, nets[0].network)
 
     def flat_grad(self, grads: list[torch.Tensor]) -> torch.Tensor:
         """The gradients of `params` (in their order) as one (K, PARAMETERS) tensor."""
@@ -182,7 +234,7 @@ class StackedQNet:
         return self.flat.shape[0]
 
     def __call__(self, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
-        return stacked_forward(self.params, grid, ego)
+        return stacked_forward(self.params, grid, ego, self.network)
 
     def copy_from(self, other: StackedQNet, agents: torch.Tensor) -> None:
         """Copy the parameters of the agents where `agents` (K,) is True from `other`."""
@@ -191,10 +243,10 @@ class StackedQNet:
 
     def to_net(self, agent: int) -> LaneChangeQNet:
         """Agent `agent`'s network as a LaneChangeQNet (for the greedy policy and checkpoints)."""
-        net = LaneChangeQNet()
+        net = LaneChangeQNet(self.network)
         with torch.no_grad():
             for name, param in net.named_parameters():
-                param.copy_(_from_stacked(name, self.params[name][agent], param))
+                param.copy_(_from_stacked(name, self.params[name][agent], param, self.network))
         return net
 
     def load_net(self, agent: int, net: LaneChangeQNet) -> None:
@@ -203,10 +255,10 @@ class StackedQNet:
                 self.params[name][agent] = value
 
 
-def make_actor(net: LaneChangeQNet | None = None) -> QValueActor:
+def make_actor(net: LaneChangeQNet | None = None, network: str = "paper") -> QValueActor:
     """Greedy Q-value actor reading the env's `grid` and `ego` observation keys."""
     return QValueActor(
-        net if net is not None else LaneChangeQNet(),
+        net if net is not None else LaneChangeQNet(network),
         in_keys=["grid", "ego"],
         spec=Categorical(N_ACTIONS),
     )

@@ -13,7 +13,7 @@ import torch
 from highway_env.vehicle.behavior import IDMVehicle
 from tensordict import TensorDict
 
-from lcbench.agents.network import make_actor
+from lcbench.agents.network import make_actor, network_of
 from lcbench.env import KEEP, LEFT, RIGHT, idm
 from lcbench.env.ego import MPH
 
@@ -23,7 +23,7 @@ HELD_UP_LOOKAHEAD_M = 56.0  # the paper's "car ahead" horizon: rows 0..27 of the
 
 def greedy_policy(q_network_state: dict) -> Policy:
     """argmax_a Q(s, a) of a trained network through TorchRL's QValueActor."""
-    actor = make_actor()
+    actor = make_actor(network=network_of(q_network_state))
     actor.load_state_dict(q_network_state)
     actor.eval()
 

@@ -19,6 +19,15 @@ from lcbench.errors import ConfigError
 TRAFFIC_CORES = ("fast", "highway_env", "sumo")
 SUMO_CAR_FOLLOW_MODELS = ("Krauss", "IDM")
 SUMO_LANE_CHANGE_MODELS = ("LC2013", "SL2015")
+RULE_CHECKS = ("trajectory", "gap", "both")
+EGO_SPEED_RULES = ("lcbench", "original_code")
+COLLISION_SHAPES = ("polygon", "box")
+CORE_OPTIONS = {
+    "traffic_sees_ego": ("fast",),
+    "collision_shape": ("fast",),
+    "struck_cars_stay": ("fast", "highway_env"),
+}
+"""The world options that only some traffic cores implement (the others refuse them)."""
 MIN_SPAWN_GAP_M = 12.0
 """No two traffic cars are placed closer than this in one lane (bounds the density)."""
 
@@ -31,6 +40,11 @@ class RulesConfig:
     horizon_steps: int = number(100, 1, 10_000, doc="points of the prediction")
     step_s: float = number(0.02, 0.0, 1.0, open_low=True, doc="s between points")
     threshold_m: float = number(8.0, 0.0, 100.0, doc="closest allowed distance, m")
+    # trajectory: the paper's prediction; gap: the published code's commented-out rule (no car
+    # of the target lane within gap_ahead_m ahead and gap_behind_m behind); both: either vetoes
+    check: str = choice("trajectory", RULE_CHECKS)
+    gap_ahead_m: float = number(25.0, 0.0, 500.0, doc="gap rule, m ahead (centre to centre)")
+    gap_behind_m: float = number(30.0, 0.0, 500.0, doc="gap rule, m behind")
 
 
 @dataclass
@@ -40,6 +54,9 @@ class EnvConfig:
     lanes_count: int = number(3, 3, 3, doc="the paper's road")
     lane_width: float = number(4.0, 2.0, 6.0, doc="m")
     lap_length_m: float = number(6946.0, 0.0, 100_000.0, open_low=True, doc="one episode, m")
+    # a lap also ends (truncated) after this much simulated time; 0: never. Where wrecks stay,
+    # an ego that keeps its lane behind one would otherwise never finish its lap.
+    episode_time_limit_s: float = number(0.0, 0.0, 86_400.0, doc="simulated s; 0: none")
     simulation_frequency: int = number(15, 1, 100, doc="Hz")
     decision_min_interval_s: float = number(1.0, 0.0, 60.0, open_low=True, doc="s")
     settle_offset_m: float = number(0.3, 0.0, 2.0, open_low=True, doc="settled within, m")
@@ -52,11 +69,23 @@ class EnvConfig:
     ego_target_speed_mph: float = number(49.5, 0.0, 200.0, open_low=True)
     speed_limit_mph: float = number(50.0, 0.0, 200.0, open_low=True)
     ego_acceleration: float = number(5.0, 0.0, 10.0, open_low=True, doc="m/s^2")
-    ego_follow_distance_m: float = number(20.0, 0.0, 200.0, doc="bumper to bumper, m")
+    ego_follow_distance_m: float = number(20.0, 0.0, 200.0, doc="m, see ego_speed_rule")
+    # lcbench: brake behind a slower car (or any car under half the distance) in the ego's or
+    # its target lane, bumper to bumper; original_code: the published code's, target lane only,
+    # centre to centre, now or at the end of the planned path, hold behind a faster car, acting
+    # ego_actuation_lag_s later (lcbench/env/ego.py)
+    ego_speed_rule: str = choice("lcbench", EGO_SPEED_RULES)
+    ego_actuation_lag_s: float = number(1.0, 0.0, 5.0, doc="original_code rule: planned path, s")
     reward: str = choice("paper", tuple(REWARD_VARIANTS))
     reward_overrides: dict[str, Any] = field(default_factory=dict)
     rules: RulesConfig = field(default_factory=RulesConfig)
     collision_terminates: bool = False
+    # the published code's world (CORE_OPTIONS: the cores that have each): traffic that does
+    # not yield to the ego; a struck car stays on the road and brakes to a stop until it leaves
+    # the window; the code's collision box (|dx| < 5.5 m, |dy| < 2.5 m) for the ego's contacts
+    traffic_sees_ego: bool = True
+    struck_cars_stay: bool = False
+    collision_shape: str = choice("polygon", COLLISION_SHAPES)
     chain_window_s: float = number(5.0, 0.0, 600.0, doc="s after an ego lane change")
     chain_zone_m: list[float] = pair([-100.0, 20.0], -2000.0, 2000.0, doc="x - ego x, m")
     # The SUMO core's own keys (`traffic_core: sumo`, lcbench/env/sumo_traffic.py); the other
@@ -115,6 +144,11 @@ def check_env_config(cfg: EnvConfig, prefix: str = "") -> EnvConfig:
         )
     if cfg.ego_target_speed_mph > cfg.speed_limit_mph:
         fail(f"{prefix}ego_target_speed_mph", cfg.ego_target_speed_mph, "exceeds speed_limit_mph")
+    defaults = EnvConfig()
+    for key, cores in CORE_OPTIONS.items():
+        if getattr(cfg, key) != getattr(defaults, key) and cfg.traffic_core not in cores:
+            where = " or ".join(f"traffic_core={core}" for core in cores)
+            fail(f"{prefix}{key}", getattr(cfg, key), f"supported by {where} only")
     if cfg.max_decision_period_s < cfg.decision_min_interval_s:
         fail(
             f"{prefix}max_decision_period_s",

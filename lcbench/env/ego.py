@@ -16,6 +16,7 @@ it alike.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -30,13 +31,39 @@ MPH = 0.44704
 LeaderFn = Callable[[float, int], "tuple[float, float] | None"]
 
 
-def speed_command(speed, gap, lead_speed, cruise, accel, follow, dt):
-    """The rule's acceleration; `gap` is bumper to bumper to the car ahead (inf: none)."""
-    slow_down = (gap < follow) & ((lead_speed < speed) | (gap < 0.5 * follow))
-    command = np.where(slow_down, -accel, accel)
+def clip_command(command, speed, cruise, dt):
+    """An acceleration that neither passes the target speed nor reverses, within one step."""
     upper = (cruise - speed) / dt
     lower = -speed / dt
     return np.minimum(np.maximum(command, lower), upper)
+
+
+def speed_command(speed, gap, lead_speed, cruise, accel, follow, dt):
+    """The rule's acceleration; `gap` is bumper to bumper to the car ahead (inf: none)."""
+    slow_down = (gap < follow) & ((lead_speed < speed) | (gap < 0.5 * follow))
+    return clip_command(np.where(slow_down, -accel, accel), speed, cruise, dt)
+
+
+def code_leader(ego_x, ego_speed, target, car_x, car_speed, car_lane, valid, follow, lag_s):
+    """The published code's "car ahead" for each of K egos: a car of the target lane (only)
+    within `follow` m ahead centre to centre, now or with both projected `lag_s` on at constant
+    speed (the end of the planned path). Cars are (K, T) arrays, `valid` masks them. Returns
+    (is there one (K,), the speed of the nearest one now (K,))."""
+    if not car_x.shape[1]:
+        return np.zeros(len(ego_x), dtype=bool), np.zeros(len(ego_x))
+    follow = np.asarray(follow, dtype=float).reshape(-1, 1)  # one per ego, or one for all
+    now = car_x - ego_x[:, None]
+    later = (car_x + car_speed * lag_s) - (ego_x + ego_speed * lag_s)[:, None]
+    close = ((now > 0) & (now < follow)) | ((later > 0) & (later < follow))
+    inside = valid & (car_lane == target[:, None]) & close
+    nearest = np.where(inside, now, np.inf).argmin(axis=1)
+    return inside.any(axis=1), car_speed[np.arange(len(ego_x)), nearest]
+
+
+def code_speed_command(speed, ahead, lead_speed, accel):
+    """The published code's command: slower car ahead: brake; a car ahead not slower: hold;
+    none: speed up (the target and 0 are the clip's, when the command is applied)."""
+    return np.where(ahead, np.where(lead_speed < speed, -accel, 0.0), accel)
 
 
 class EgoVehicle(ControlledVehicle):
@@ -57,6 +84,9 @@ class EgoVehicle(ControlledVehicle):
         lanes_count: int,
         leader: LeaderFn,
         dt: float,
+        rule: str = "lcbench",
+        lag_s: float = 1.0,
+        scene: Callable[[], object] | None = None,
     ):
         super().__init__(road, position, heading, speed, target_lane_index, cruise_speed)
         self.cruise_speed = cruise_speed
@@ -66,6 +96,10 @@ class EgoVehicle(ControlledVehicle):
         self.lanes_count = lanes_count
         self.leader = leader
         self.dt = dt
+        self.rule, self.lag_s, self.scene = rule, lag_s, scene
+        # the original_code rule's planned path: commands act lag_steps steps after they are made
+        self.lag_steps = round(lag_s / dt) if rule == "original_code" else 0
+        self.planned = deque([0.0] * self.lag_steps)
 
     @classmethod
     def create_from(cls, vehicle) -> Vehicle:
@@ -90,6 +124,8 @@ class EgoVehicle(ControlledVehicle):
         return best[0] - self.LENGTH, best[1]
 
     def longitudinal_command(self) -> float:
+        if self.rule == "original_code":
+            return self._code_command()
         gap, lead_speed = self.gap_ahead()
         return float(
             speed_command(
@@ -102,6 +138,25 @@ class EgoVehicle(ControlledVehicle):
                 self.dt,
             )
         )
+
+    def _code_command(self) -> float:
+        snap = self.scene()
+        ahead, lead = code_leader(
+            np.array([float(self.position[0])]),
+            np.array([float(self.speed)]),
+            np.array([self.target_lane_index[2]]),
+            snap.x[None, :],
+            snap.speed[None, :],
+            snap.lane[None, :],
+            np.ones((1, len(snap.x)), dtype=bool),
+            self.follow_distance,
+            self.lag_s,
+        )
+        command = float(code_speed_command(self.speed, ahead[0], lead[0], self.accel_rate))
+        if self.lag_steps:
+            self.planned.append(command)
+            command = self.planned.popleft()
+        return float(clip_command(command, self.speed, self.cruise_speed, self.dt))
 
     def act(self, action=None) -> None:
         steering = self.steering_control(self.target_lane_index)

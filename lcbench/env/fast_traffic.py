@@ -46,12 +46,20 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from lcbench.compat import clip_ufunc as _clip
 from lcbench.env import idm
-from lcbench.env.ego import EgoVehicle, speed_command
+from lcbench.env.ego import (
+    EgoVehicle,
+    clip_command,
+    code_leader,
+    code_speed_command,
+    speed_command,
+)
 from lcbench.env.traffic import StepEvents, TrafficCore, TrafficParams, TrafficSnapshot, lane_of
 
 _FIELDS = ("x", "y", "h", "v", "tv", "delta", "timer", "ix", "iy", "length", "width", "diag")
 _INT_FIELDS = ("lane", "tlane", "uid", "lap")
+_BOOL_FIELDS = ("pending", "wreck")  # an impact to apply at the next step; a struck car
 _PAD = np.array([-2, -2])
+BOX_M = (5.5, 2.5)  # the published code's collision box, |dx| and |dy| centre to centre
 
 
 def _not_zero(a: np.ndarray, eps: float = 1e-2) -> np.ndarray:
@@ -83,6 +91,11 @@ class FastLaps:
         self.max_steering = float(vehicle.MAX_STEERING_ANGLE)
         self.views: list[FastTraffic | None] = [None] * laps
         self.ego_crashed = np.zeros(laps, dtype=bool)
+        # the published code's world, as options (one per core: every lap has the same config)
+        self.sees_ego, self.struck_stay, self.box = True, False, False
+        self.code_rule, self.lag_s, self.lag_steps = False, 0.0, 0
+        self.planned = np.zeros((laps, 0))  # the code rule's commands, lag_steps ahead
+        self.plan_at = np.zeros(laps, dtype=np.int64)
         # the egos' speed rule, per lap (set by each lap's ego)
         self.cruise, self.accel, self.follow = np.zeros(laps), np.zeros(laps), np.zeros(laps)
         self.dt = 1.0
@@ -134,7 +147,8 @@ class FastLaps:
             setattr(self, name, np.zeros(n))
         for name in _INT_FIELDS:
             setattr(self, name, np.zeros(n, dtype=np.int64))
-        self.pending = np.zeros(n, dtype=bool)
+        for name in _BOOL_FIELDS:
+            setattr(self, name, np.zeros(n, dtype=bool))
         self._changed()
 
     def _append(self, rows: dict[str, list]) -> None:
@@ -146,11 +160,12 @@ class FastLaps:
             values = rows.get(name, [defaults.get(name, 0.0)] * count)
             old = getattr(self, name)
             setattr(self, name, np.concatenate([old, np.asarray(values, dtype=old.dtype)]))
-        self.pending = np.concatenate([self.pending, np.zeros(count, dtype=bool)])
+        for name in _BOOL_FIELDS:
+            setattr(self, name, np.concatenate([getattr(self, name), np.zeros(count, dtype=bool)]))
         self._changed()
 
     def _delete(self, rows) -> None:
-        for name in _FIELDS + _INT_FIELDS + ("pending",):
+        for name in _FIELDS + _INT_FIELDS + _BOOL_FIELDS:
             setattr(self, name, np.delete(getattr(self, name), rows))
         self._changed()
 
@@ -216,14 +231,19 @@ class FastLaps:
         ego_acc = self._ego_acceleration(active)  # the egos act first, as in Road.act
         acceleration = np.concatenate((ego_acc, self.decide(None if everyone else active)))
         steering = self._steering(np.arange(len(self.x)), self.tlane)
+        if self.struck_stay and self.wreck.any():  # Vehicle.clip_actions of a crashed car
+            acceleration = np.where(self.wreck, -1.0 * self.v, acceleration)
+            steering = np.where(self.wreck, 0.0, steering)
         self._integrate(acceleration, steering, dt, None if everyone else active[self.lap])
         self._lists = None
         crashed = self._collide(dt, active)
         busy = self._laps_to_resolve(active, crashed)
+        # by uid: resolving one lap deletes and appends rows, which moves the other laps' rows
+        crashed_uids = {lap: self.uid[rows].tolist() for lap, rows in crashed.items()}
         return [
             None
             if not on
-            else self.views[lap]._resolve(crashed.get(lap, []))
+            else self.views[lap]._resolve(crashed_uids.get(lap, []))
             if busy[lap]
             else StepEvents()
             for lap, on in enumerate(active.tolist())
@@ -243,12 +263,36 @@ class FastLaps:
         return busy & active
 
     def _ego_acceleration(self, active: np.ndarray) -> np.ndarray:
-        """EgoVehicle.act's speed rule for every ego row, behind its nearest leader."""
-        gap, lead_speed = self._ego_gaps()
-        acc = speed_command(
-            self.v[: self.laps], gap, lead_speed, self.cruise, self.accel, self.follow, self.dt
+        """EgoVehicle.act's speed rule for every ego row: lcbench's behind its nearest leader,
+        or the published code's through its planned path (`lcbench.env.ego`)."""
+        k, v = self.laps, self.v[: self.laps]
+        if not self.code_rule:
+            gap, lead_speed = self._ego_gaps()
+            acc = speed_command(v, gap, lead_speed, self.cruise, self.accel, self.follow, self.dt)
+            return np.where(active, acc, 0.0)
+        t = self._traffic
+        bands = np.array(self._row_lists()[4])
+        ahead, lead = code_leader(
+            self.x[:k],
+            v,
+            self.tlane[:k],
+            np.broadcast_to(self.x[t], (k, len(t))),
+            np.broadcast_to(self.v[t], (k, len(t))),
+            np.broadcast_to(bands[t], (k, len(t))),
+            self.lap[t][None, :] == np.arange(k)[:, None],
+            self.follow,
+            self.lag_s,
         )
-        return np.where(active, acc, 0.0)
+        command = code_speed_command(v, ahead, lead, self.accel)
+        if self.lag_steps:
+            laps = np.flatnonzero(active)
+            at = self.plan_at[laps]
+            planned = self.planned[laps, at]
+            self.planned[laps, at] = command[laps]
+            self.plan_at[laps] = (at + 1) % self.lag_steps
+            command = np.zeros(k)
+            command[laps] = planned
+        return np.where(active, clip_command(command, v, self.cruise, self.dt), 0.0)
 
     def _ego_gaps(self) -> tuple[np.ndarray, np.ndarray]:
         """Bumper-to-bumper gap and speed of each ego's nearest traffic car ahead in its band or
@@ -284,6 +328,9 @@ class FastLaps:
         """
         x = self.x
         rows, lanes = np.nonzero(np.abs(self.y[:, None] - self.lane_y) <= self.band_half)
+        if not self.sees_ego:  # the traffic's IDM and MOBIL do not know the egos are there
+            keep = rows >= self.laps
+            rows, lanes = rows[keep], lanes[keep]
         groups = self.lap[rows] * self.n_lanes + lanes
         keys = groups * self._key_span + x[rows]
         order = keys.argsort(kind="stable")
@@ -335,6 +382,9 @@ class FastLaps:
         if active is not None:  # a lap that waits neither changes its mind nor resets timers
             mine = active[self.lap[laps:]]
             moving, firing = moving & mine, firing & mine
+        if self.struck_stay:  # IDMVehicle.act returns at once for a crashed vehicle
+            wrecks = self.wreck[laps:]
+            moving, firing = moving & ~wrecks, firing & ~wrecks
         changing = moving.nonzero()[0] + laps
         firing = firing.nonzero()[0] + laps
         nf, nc = len(firing), len(changing)
@@ -461,6 +511,8 @@ class FastLaps:
         d_star = idm.DISTANCE_WANTED + ve * idm.TIME_WANTED + ve * dv / idm.SQRT_AB2
         close = (0 < d) & (d < d_star) & (cols[None, :] != changing[:, None])
         close &= self.lane[None, :] != mine[:, None]
+        if not self.sees_ego:
+            close &= cols[None, :] >= self.laps
         if self.laps > 1:
             close &= self.lap[None, :] == self.lap[changing, None]
         effective = np.where(cols[None, :] < changing[:, None], post[None, :], pre[None, :])
@@ -582,6 +634,12 @@ class FastLaps:
         for p in near:
             a, b = il[p], jl[p]
             dx, dy = xs[b] - xs[a], ys[b] - ys[a]
+            if self.box and a < laps:  # the published code's box, no physics of a contact
+                if abs(dx) < BOX_M[0] and abs(dy) < BOX_M[1]:
+                    self.ego_crashed[a] = True
+                    if b not in crashed:
+                        crashed.append(b)
+                continue
             if math.sqrt(dx * dx + dy * dy) > (diag[a] + diag[b]) / 2 + vs[a] * dt:
                 continue
             ca, sa, cb, sb = math.cos(hs[a]), math.sin(hs[a]), math.cos(hs[b]), math.sin(hs[b])
@@ -667,6 +725,9 @@ class FastTraffic(TrafficCore):
             raise ValueError("every lap of a FastLaps core needs the same road")
         self.lap = lap
         self.core.views[lap] = self
+        self.core.sees_ego = params.traffic_sees_ego
+        self.core.struck_stay = params.struck_cars_stay
+        self.core.box = params.collision_shape == "box"
         self._missing = 0
         self._render: dict[int, IDMVehicle] = {}
 
@@ -710,6 +771,7 @@ class FastTraffic(TrafficCore):
         self.road.vehicles = [ego]
         self._render = {}
         self._missing = 0
+        self._forget_contacts()
         self.core.clear_lap(self.lap)
         self.core.ego_crashed[self.lap] = False
         ego_x, ego_speed = float(ego.position[0]), float(ego.speed)
@@ -721,6 +783,7 @@ class FastTraffic(TrafficCore):
             self.core._append(self.core.traffic_rows(self.lap, cars))
 
     def place(self, vehicles: list[tuple[float, int, float, float]]) -> None:
+        self._forget_contacts()
         self.core.clear_lap(self.lap)
         cars = [(x, lane, speed, desired, self._timer()) for x, lane, speed, desired in vehicles]
         if cars:
@@ -745,32 +808,40 @@ class FastTraffic(TrafficCore):
         active[self.lap] = True
         return self.core.step(active, dt)[self.lap]
 
-    def _resolve(self, crashed: list[int]) -> StepEvents:
+    def _resolve(self, crashed_uids: list[int]) -> StepEvents:
         """HighwayEnvTraffic.step's resolution: count, report, recycle (same order, same RNG).
 
-        Traffic-traffic collisions are reported once per touching pair, at its midpoint.
+        Traffic-traffic collisions are reported once per touching pair, at its midpoint. With
+        `struck_cars_stay` the lap's wrecks count as crashed (highway-env keeps their flag) and
+        the crashed rows become wrecks instead of being recycled.
         """
         core, ego = self.core, self.lap
-        events = StepEvents()
-        if crashed or core.ego_crashed[ego]:
-            hits: set[int] = set()
-            if core.ego_crashed[ego]:
-                hits = {row for row in crashed if core.touching(row, ego)}
-                events.ego_collisions = max(len(hits), 1)
-                core.ego_crashed[ego] = False
-                core.pending[ego] = False
-                core.ix[ego] = core.iy[ego] = 0.0
-                core._any_pending = bool(core.pending.any())
-            others = [row for row in crashed if row not in hits]
-            events.traffic_collision_x = [
-                float(core.x[a] + core.x[b]) / 2
-                for k, a in enumerate(others)
-                for b in others[k + 1 :]
-                if core.touching(a, b)
-            ]
+        crashed = [int(np.flatnonzero(core.uid == uid)[0]) for uid in crashed_uids]
+        if core.struck_stay:
+            rows = core.lap_rows(self.lap)
+            crashed = sorted(set(crashed) | set(rows[core.wreck[rows]].tolist()))
+        ego_crashed, hits = bool(core.ego_crashed[ego]), []
+        if ego_crashed:
+            hits = [row for row in crashed if core.touching(row, ego)]
+            core.ego_crashed[ego] = False
+            core.pending[ego] = False
+            core.ix[ego] = core.iy[ego] = 0.0
+            core._any_pending = bool(core.pending.any())
+        others = [row for row in crashed if row not in hits]
+        uid = core.uid.tolist() if crashed else []
+        pairs = {
+            (uid[a], uid[b]): float(core.x[a] + core.x[b]) / 2
+            for k, a in enumerate(others)
+            for b in others[k + 1 :]
+            if core.touching(a, b)
+        }
+        events = self._events(ego_crashed, {uid[row] for row in hits}, pairs)
+        if core.struck_stay:
+            core.wreck[crashed] = True
+        elif crashed:
             ego_x = float(core.x[ego])
-            for uid in core.uid[crashed].tolist():
-                row = int(np.flatnonzero(core.uid == uid)[0])
+            for gone in core.uid[crashed].tolist():
+                row = int(np.flatnonzero(core.uid == gone)[0])
                 self._recycle(row, ahead=bool(core.x[row] < ego_x))
         self._recycle_out_of_window()
         return events
@@ -892,6 +963,11 @@ class ArrayEgo(EgoVehicle):
         core.cruise[row], core.accel[row] = self.cruise_speed, self.accel_rate
         core.follow[row], core.dt = self.follow_distance, self.dt
         core.tv[row] = self.target_speed
+        core.code_rule, core.lag_s = self.rule == "original_code", self.lag_s
+        if core.planned.shape[1] != self.lag_steps:
+            core.lag_steps = self.lag_steps
+            core.planned = np.zeros((core.laps, self.lag_steps))
+        core.planned[row], core.plan_at[row] = 0.0, 0  # the planned path starts as "hold"
 
     def _field(name: str, doc: str):  # a property factory, used in the class body only
         def get(self):

@@ -209,6 +209,9 @@ class LaneChangeEnv(AbstractEnv):
             vehicles_count=vehicles_count(p),
             window=tuple(p.traffic_window_m),
             speed_range=tuple(p.traffic_speed_range),
+            traffic_sees_ego=p.traffic_sees_ego,
+            struck_cars_stay=p.struck_cars_stay,
+            collision_shape=p.collision_shape,
         )
         traffic_rng = np.random.default_rng(self.np_random.integers(2**63))
         self.traffic = self._make_traffic(self.road, traffic, traffic_rng)
@@ -224,6 +227,8 @@ class LaneChangeEnv(AbstractEnv):
             lanes_count=p.lanes_count,
             leader=self.traffic.leader,
             dt=self.dt,
+            rule=p.ego_speed_rule,
+            lag_s=p.ego_actuation_lag_s,
         )
         self.traffic.populate(self.vehicle)
         self.start_x = EGO_START_X
@@ -348,7 +353,7 @@ class LaneChangeEnv(AbstractEnv):
             self.frame_callback()
         if period.collisions and p.collision_terminates:
             return True
-        if self.distance >= p.lap_length_m:
+        if self._lap_over():
             return True
         settled = abs(ego.position[1] - period.target_y) < p.settle_offset_m
         return (period.steps >= period.min_steps and settled) or period.steps >= period.max_steps
@@ -381,12 +386,20 @@ class LaneChangeEnv(AbstractEnv):
             self.totals[key] += value
 
     def rule_filter_allows(self, target_lane: int) -> bool:
-        """The rule filter's verdict on a change into target_lane, whether or not it is on."""
+        """The rule filter's verdict on a change into target_lane, whether or not it is on:
+        the trajectory prediction, the published code's gap rule, or both (`rules.check`)."""
         snap = self.traffic.snapshot()
         in_lane = snap.lane == target_lane
         ego = self.vehicle
+        rules, x = self.params.rules, float(ego.position[0])
+        if rules.check in ("gap", "both"):
+            gap = snap.x[in_lane] - x
+            if np.any((gap < rules.gap_ahead_m) & (gap > -rules.gap_behind_m)):
+                return False
+        if rules.check == "gap":
+            return True
         return self.rule_filter.is_safe(
-            float(ego.position[0]),
+            x,
             float(ego.position[1]),
             float(ego.speed),
             target_lane * self.params.lane_width,
@@ -407,7 +420,13 @@ class LaneChangeEnv(AbstractEnv):
         return bool(self.params.collision_terminates and self.outcome.collisions > 0)
 
     def _is_truncated(self) -> bool:
-        return self.distance >= self.params.lap_length_m
+        return self._lap_over()
+
+    def _lap_over(self) -> bool:
+        """The lap is driven, or its time is up (`episode_time_limit_s`)."""
+        p = self.params
+        out_of_time = p.episode_time_limit_s > 0 and self.time >= p.episode_time_limit_s - 1e-9
+        return self.distance >= p.lap_length_m or out_of_time
 
     # ------------------------------------------------------------------ state and info
     @property

@@ -95,13 +95,18 @@ class FastLapsEnv(LoopedLaps):
         return results
 
 
+def joint_laps(env_cfg: EnvConfig) -> bool:
+    """Whether one process can drive several laps of this env at once (libsumo cannot)."""
+    return env_cfg.traffic_core != "sumo"
+
+
 def make_laps(env_cfg: EnvConfig, seeds: Sequence[int], stage: str) -> LoopedLaps:
     """The fastest laps for this config: one fast core for all laps, else looped envs.
 
     `traffic_core: sumo` drives one lap per process: libsumo runs one simulation per process
     (`lcbench.env.sumo_traffic`), so more laps are refused here, in one line, before any env
     is made."""
-    if env_cfg.traffic_core == "sumo" and len(seeds) > 1:
+    if not joint_laps(env_cfg) and len(seeds) > 1:
         raise ConfigError(
             f"traffic_core=sumo runs one lap per process (libsumo), got {len(seeds)} seeds "
             "in one job; use seeds_per_job 1 (or one seed per run)"

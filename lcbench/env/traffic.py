@@ -30,6 +30,10 @@ class TrafficParams:
     start_clearance: tuple[float, float] = (-80.0, 30.0)
     spawn_band_m: float = 30.0
     min_spawn_gap_m: float = 12.0
+    # the published code's world, as options (EnvConfig documents them; the fast core has them)
+    traffic_sees_ego: bool = True
+    struck_cars_stay: bool = False
+    collision_shape: str = "polygon"
 
 
 @dataclass
@@ -68,7 +72,8 @@ class TrafficCore(ABC):
 
     A core owns the traffic vehicles, keeps `params.vehicles_count` of them inside the window
     around the ego for the whole lap (recycling those that leave it), resolves collisions by
-    removing the traffic vehicles involved, and reports them.
+    removing the traffic vehicles involved (or, with `struck_cars_stay`, leaving them on the
+    road as wrecks that brake to a stop), and reports them.
     """
 
     def __init__(self, road: Road, params: TrafficParams, rng: np.random.Generator):
@@ -76,6 +81,28 @@ class TrafficCore(ABC):
         self.params = params
         self.rng = rng
         self.ego: Vehicle | None = None
+        self._forget_contacts()
+
+    def _forget_contacts(self) -> None:
+        self._ego_contacts: set = set()
+        self._pair_contacts: set = set()
+
+    def _events(self, ego_crashed: bool, ego_hits: set, pairs: dict) -> StepEvents:
+        """A step's collisions: `ego_hits` the vehicles touching the ego, `pairs` the touching
+        traffic pairs (key: the pair, value: its mean x).
+
+        Removed vehicles cannot touch twice; with `struck_cars_stay` a contact lasting several
+        steps is one collision, so only contacts that did not exist at the step before count.
+        """
+        if not self.params.struck_cars_stay:
+            ego = max(len(ego_hits), 1) if ego_crashed else 0
+            return StepEvents(ego_collisions=ego, traffic_collision_x=list(pairs.values()))
+        ego = 0
+        if ego_crashed:
+            ego = len(ego_hits - self._ego_contacts) if ego_hits else int(not self._ego_contacts)
+        fresh = [x for pair, x in pairs.items() if pair not in self._pair_contacts]
+        self._ego_contacts, self._pair_contacts = set(ego_hits), set(pairs)
+        return StepEvents(ego_collisions=ego, traffic_collision_x=fresh)
 
     @abstractmethod
     def populate(self, ego: Vehicle) -> None:
@@ -98,7 +125,14 @@ class TrafficCore(ABC):
         from lcbench.env.ego import EgoVehicle
 
         position = self.road.network.get_lane(lane_index).position(x, 0.0)
-        return EgoVehicle(self.road, position, speed=speed, target_lane_index=lane_index, **rule)
+        return EgoVehicle(
+            self.road,
+            position,
+            speed=speed,
+            target_lane_index=lane_index,
+            scene=self.snapshot,
+            **rule,
+        )
 
     def follower(self, x: float, lane: int) -> tuple[float, float] | None:
         """Centre-to-centre distance and speed of the nearest traffic vehicle behind x in lane."""
@@ -157,6 +191,7 @@ class HighwayEnvTraffic(TrafficCore):
     def populate(self, ego: Vehicle) -> None:
         self.ego = ego
         self._missing = 0
+        self._forget_contacts()
         self.road.vehicles = [ego]
         for x, lane, desired in self._initial_slots(ego.position[0]):
             initial = desired if x > ego.position[0] else min(desired, 0.5 * desired + ego.speed)
@@ -176,6 +211,7 @@ class HighwayEnvTraffic(TrafficCore):
         return vehicle
 
     def place(self, vehicles: list[tuple[float, int, float, float]]) -> None:
+        self._forget_contacts()
         self.road.vehicles = [self.ego] + [
             self._make_vehicle(x, lane, speed, desired) for x, lane, speed, desired in vehicles
         ]
@@ -187,24 +223,23 @@ class HighwayEnvTraffic(TrafficCore):
     def step(self, dt: float) -> StepEvents:
         self.road.act()
         self.road.step(dt)
-        events = StepEvents()
         crashed = [v for v in self.traffic if v.crashed]
-        if self.ego.crashed:
+        ego_crashed, hits = self.ego.crashed, []
+        if ego_crashed:
             hits = [v for v in crashed if self._touching(v, self.ego)]
-            events.ego_collisions = max(len(hits), 1)
             self.ego.crashed = False
             self.ego.impact = None
-        else:
-            hits = []
         others = [v for v in crashed if v not in hits]
-        events.traffic_collision_x = [
-            float(a.position[0] + b.position[0]) / 2
+        pairs = {
+            (a, b): float(a.position[0] + b.position[0]) / 2
             for i, a in enumerate(others)
             for b in others[i + 1 :]
             if self._touching(a, b)
-        ]
-        for vehicle in crashed:
-            self._recycle(vehicle, ahead=vehicle.position[0] < self.ego.position[0])
+        }
+        events = self._events(ego_crashed, set(hits), pairs)
+        if not self.params.struck_cars_stay:  # else highway-env brakes a crashed car to a stop
+            for vehicle in crashed:
+                self._recycle(vehicle, ahead=vehicle.position[0] < self.ego.position[0])
         self._recycle_out_of_window()
         return events
 

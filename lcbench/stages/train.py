@@ -16,6 +16,7 @@ from mlflow.tracking import MlflowClient
 from lcbench import tracking
 from lcbench.agents.dqn import train_dqn
 from lcbench.config import Config
+from lcbench.env.laps import joint_laps
 from lcbench.errors import first_line
 from lcbench.names import EPISODE_METRICS, EPISODE_SENTINEL, LEARNING_METHODS, PERF_PREFIX
 from lcbench.process import configure_process
@@ -122,6 +123,11 @@ def train_stages(
     """Train the seeds of one config (`cfgs` differ in `seed` only), each as its own run."""
     if cfgs[0].method.name not in LEARNING_METHODS:
         return [StageResult(None, "not_applicable") for _ in cfgs]
+    if len(cfgs) > 1 and not joint_laps(cfgs[0].env):  # SUMO: one lap at a time, seed by seed
+        return [
+            train_stages([cfg], client, experiment_id, [label], progress)[0]
+            for cfg, label in zip(cfgs, labels, strict=True)
+        ]
     configure_process(cfgs[0].threads)
     results: list[StageResult | None] = [None] * len(cfgs)
     todo, runs, resumes = [], [], []
