@@ -185,7 +185,10 @@ def _directory_lock(directory: Path) -> Iterator[None]:
     """An exclusive flock on the directory itself (released by the kernel if we are killed)."""
     fd = os.open(directory, os.O_RDONLY)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as exc:  # a file system without flock: the link below still never
+            log.debug("no lock on %s (%s)", directory, exc)  # puts a store over another
         yield
     finally:
         os.close(fd)  # closing releases the lock
@@ -232,7 +235,15 @@ def _create_sqlite_store(path: Path, uri: str) -> None:
             SqlAlchemyStore._engine_map.pop(tmp_uri, None)  # never used again under this name
             with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
-            os.replace(tmp, path)
+            if path.exists():  # an empty file: nothing in it to lose
+                os.replace(tmp, path)
+            else:
+                try:
+                    os.link(tmp, path)  # never over a store another process just made
+                except FileExistsError:
+                    log.info("another process created %s first", path)
+                except OSError:  # no hard links here: the directory lock has to do
+                    os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
     log.info("created a new tracking store %s", path)
