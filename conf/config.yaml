@@ -9,6 +9,7 @@ defaults:
   - rules: "off"
   - agent: dqn_paper
   - method: dqn
+  - world: default          # a named set of env/agent options (conf/world/), after env and agent
   - _self_
   - experiment: null        # experiment=paper_table|reward_ablation|smoke (sweeps, --multirun)
   - override hydra/launcher: joblib

@@ -95,6 +95,7 @@ class Config:
     threads: int = number(1, 1, 256, doc="torch threads of one job")
     progress: bool = True
     experiment_name: str = "adhoc"
+    world_name: str = "default"  # which named world (conf/world/) the run belongs to: a label
 
 
 def check_name(key: str, value: str) -> None:
@@ -136,6 +137,7 @@ def validate(cfg: Config) -> Config:
         fail("seeds", cfg.seeds, "a seed appears twice")
     check_name("tracking.experiment", cfg.tracking.experiment)
     check_name("experiment_name", cfg.experiment_name)
+    check_name("world_name", cfg.world_name)
     check_env_config(cfg.env, "env.")
     return cfg
 

@@ -31,6 +31,7 @@ TAGS = {
     "seed": "lcbench.seed",
     "stage": "lcbench.stage",
     "experiment": "lcbench.experiment",
+    "world": "lcbench.world",
     "train_run_id": "lcbench.train_run_id",
     "env": "lcbench.env",
     "config_hash": "lcbench.config_hash",
@@ -58,6 +59,7 @@ EPISODE_METRICS = {
         "rule_vetoes",
         "decisions",
         "distance_m",
+        "sensed_vehicles",
         "updates",
         "loss",
     ),
@@ -72,6 +74,7 @@ EPISODE_METRICS = {
         "rule_vetoes",
         "decisions",
         "distance_m",
+        "sensed_vehicles",
         "return",
     ),
 }
@@ -87,6 +90,7 @@ EPISODE_INFO = {
     "rule_vetoes": "episode_rule_vetoes",
     "decisions": "episode_decisions",
     "distance_m": "distance_m",
+    "sensed_vehicles": "episode_sensed_vehicles",
 }
 EPISODE_SENTINEL = "train/decisions"
 """Logged for every training episode in the same call as its other metrics: which are logged."""

@@ -8,5 +8,5 @@ tests/test_semantics.py holds the digests of a fixed lap and a fixed training ru
 versions, so a change of behaviour without a bump fails, and a bump shows in review.
 """
 
-ENV = 3  # 3: joint laps resolve crashes by uid (two laps crashing in one step)
+ENV = 4  # 3: joint laps resolve crashes by uid; 4: info and metrics of the sensed cars
 LEARNER = 3

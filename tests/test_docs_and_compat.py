@@ -32,7 +32,7 @@ def test_contracts_list_every_config_key():
         if (
             f"`{key}`" not in text
             and f"`{env_key}`" not in text
-            and f".{key.rsplit('.', 1)[1]}`" not in text
+            and f".{key.rsplit('.', 1)[-1]}`" not in text
         ):
             missing.append(key)
     assert not missing, f"docs/contracts.md does not list {missing}"

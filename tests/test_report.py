@@ -21,6 +21,7 @@ from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from lcbench.report.build import GifConfig, ReportConfig, build_report
+from lcbench.report.data import current_semantics
 from lcbench.report.tables import BootstrapConfig
 
 SEEDS = (0, 1, 2)
@@ -43,7 +44,7 @@ def _log_run(client, exp_id, tags, metrics, status="FINISHED", start_time=None):
     return rid
 
 
-def _tags(method, reward, rules, seed, stage, experiment, train_run_id=None):
+def _tags(method, reward, rules, seed, stage, experiment, train_run_id=None, semantics=None):
     tags = {
         "lcbench.method": method,
         "lcbench.reward": reward,
@@ -51,6 +52,9 @@ def _tags(method, reward, rules, seed, stage, experiment, train_run_id=None):
         "lcbench.seed": str(seed),
         "lcbench.stage": stage,
         "lcbench.experiment": experiment,
+        # one config per (method, reward, rules, seed, stage); reruns share it
+        "lcbench.config_hash": f"{method}-{reward}-{rules}-{seed}-{stage}",
+        "lcbench.semantics": semantics or current_semantics(method),
     }
     if train_run_id:
         tags["lcbench.train_run_id"] = train_run_id
@@ -127,6 +131,15 @@ def store(tmp_path_factory):
     uri = f"sqlite:///{root / 'mlflow.db'}"
     client = MlflowClient(tracking_uri=uri)
     exp_id = client.create_experiment("lcbench", artifact_location=(root / "art").as_uri())
+    # Runs of older semantics versions, newer than all others, with absurd values: ignored.
+    for stage in ("train", "test"):
+        _log_run(
+            client,
+            exp_id,
+            _tags("dqn", "paper", "off", 0, stage, "paper_table", semantics="env=1,learner=1"),
+            {f"{stage}/avg_speed_mph": [1.0] * N_TEST, f"{stage}/lane_changes": [999.0] * N_TEST},
+            start_time=10**13,
+        )
     # An older duplicate of dqn seed 0 with absurd values: the newer run must win.
     _log_run(
         client,
@@ -408,7 +421,7 @@ def test_compute_table_sums_what_the_runs_logged(report):
 
 def test_html_is_self_contained(report):
     page = (report.out_dir / "index.html").read_text()
-    assert page.count("data:image/png;base64,") == 3
+    assert page.count("data:image/png;base64,") == 6
     assert "data:image/gif;base64," in page
     assert "<script" not in page and "<link" not in page and 'src="http' not in page
     assert "Does rule-based DQN beat DQN?" in page
@@ -417,6 +430,7 @@ def test_html_is_self_contained(report):
     logged = Path(report.data.tracking_uri.removeprefix("sqlite:///")).parent / "test_lap.gif"
     assert (report.out_dir / "figures" / "test_lap.gif").read_bytes() == logged.read_bytes()
     assert "older duplicate run" in page
+    assert "2 run(s) computed under other semantics versions" in page
     # Train lane changes 60-ep+s (dqn), 50-ep+s (rule_dqn) over episodes 0..9, seeds 0..2.
     assert "DQN 56.5 / 31.0; Rule-based DQN 46.5 / 8.9; Rules only n/a / 5.0" in page
     assert page.count("summaries disagree") == 1 and "test/safety_rate=0.5 vs 1" in page

@@ -147,6 +147,8 @@ class PaperGrid:
             snap.speed / MPH,
             env.params.lanes_count,
         )
+        first = obs_grid.first_rows(float(ego.position[0]), snap.x)
+        env.sensed = int(obs_grid.in_grid(first).sum())  # the cars in the grid
         return {key: value.copy() for key, value in env.observation.items()}
 
 
@@ -234,6 +236,7 @@ class LaneChangeEnv(AbstractEnv):
         self.start_x = EGO_START_X
         self.last_change_time = -math.inf
         self.totals = dict.fromkeys(EPISODE_TOTALS, 0)
+        self.totals["sensed_vehicles"] = 0  # summed over decisions; info has the mean
         self.request = LaneRequest(False, lane_index[2], False, False, False)
         self.outcome = DecisionOutcome(speed_mph=self.vehicle.speed / MPH)
         self.reward_terms = dict.fromkeys(reward_terms(self.reward_params, self.outcome), 0.0)
@@ -285,6 +288,7 @@ class LaneChangeEnv(AbstractEnv):
     def _finish_step(self, action):
         """After the period: observe, reward, terminated, truncated, info."""
         obs = self.observation_type.observe()
+        self.totals["sensed_vehicles"] += self.sensed
         self.reward_terms = self._rewards(action)
         reward = float(sum(self.reward_terms.values()))
         terminated = self._is_terminated()
@@ -449,8 +453,10 @@ class LaneChangeEnv(AbstractEnv):
             "time_s": float(self.time),
             "period_s": float(self.period_s),
             "reward_terms": self.reward_terms,
+            "sensed_vehicles": self.sensed,
             **{f"episode_{k}": t[k] for k in EPISODE_TOTALS},
             "episode_avg_speed_mph": self.distance / self.time / MPH if self.time > 0 else 0.0,
+            "episode_sensed_vehicles": t["sensed_vehicles"] / max(t["decisions"], 1),
         }
 
     def close(self) -> None:

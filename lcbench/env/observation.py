@@ -41,8 +41,8 @@ def encode(
     """
     grid = np.ones((ROWS, lanes), dtype=np.float32)
     grid[EGO_ROWS, ego_lane] = ego_speed_mph / SPEED_SCALE_MPH
-    first = ANCHOR_ROW - np.floor((np.asarray(cars_x) - ego_x) / ROW_M).astype(int)
-    visible = (first + CAR_ROWS > 0) & (first < ROWS)
+    first = first_rows(ego_x, cars_x)
+    visible = in_grid(first)
     for q, lane, speed in zip(
         first[visible],
         np.asarray(cars_lane)[visible],
@@ -55,6 +55,16 @@ def encode(
         dtype=np.float32,
     )
     return {"grid": grid, "ego": ego}
+
+
+def first_rows(ego_x: float, cars_x: np.ndarray) -> np.ndarray:
+    """The grid row where each car starts (27 - floor(gap / 2)), before clipping."""
+    return ANCHOR_ROW - np.floor((np.asarray(cars_x) - ego_x) / ROW_M).astype(int)
+
+
+def in_grid(first: np.ndarray) -> np.ndarray:
+    """Which cars cover at least one row of the grid: the cars the ego senses."""
+    return (first + CAR_ROWS > 0) & (first < ROWS)
 
 
 def lane_ahead_is_empty(grid: np.ndarray, lane: int) -> bool:

@@ -20,6 +20,15 @@ from lcbench.config import check_name
 from lcbench.errors import ConfigError
 from lcbench.names import ABLATION_EXPERIMENT_TAG, METHODS, REPORT_STAGE, REWARDS, TAGS
 from lcbench.report import figures
+from lcbench.report.claims import (
+    CLAIMS,
+    calibration_display,
+    calibration_table,
+    claims_display,
+    claims_matrix,
+    world_display,
+    world_table,
+)
 from lcbench.report.clip import fetch_clip
 from lcbench.report.compute import INTRO as COMPUTE_INTRO
 from lcbench.report.compute import compute_display, compute_markdown, compute_table
@@ -71,6 +80,37 @@ class ReportConfig:
     rewards: list[str] = field(default_factory=lambda: list(REWARDS))
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     train_episodes_in_figure: int = 10
+    # The claims matrix and the one-at-a-time table: worlds (conf/world/) found by their tag
+    # in these experiments' test runs (the default world's runs are the paper table's).
+    claims_experiments: list[str] = field(
+        default_factory=lambda: ["paper_table", "claims", "one_at_a_time"]
+    )
+    claims_worlds: list[str] = field(
+        default_factory=lambda: [
+            "default",
+            "calibrated",
+            "no_yield",
+            "struck_stay",
+            "original_code",
+            "sumo",
+        ]
+    )
+    one_at_a_time_worlds: list[str] = field(
+        default_factory=lambda: [
+            "default",
+            "code_speed_rule",
+            "no_yield",
+            "struck_stay",
+            "box_collisions",
+            "gap_rule",
+            "code_collision_penalty",
+            "charge_vetoed",
+            "code_updates",
+            "staged_epsilon",
+            "keras_network",
+        ]
+    )
+    calibration_experiment: str = "calibration"
     bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
     gif: GifConfig = field(default_factory=GifConfig)
     log_to_mlflow: bool = True
@@ -102,6 +142,10 @@ def check_report_config(cfg: ReportConfig) -> None:
         "ablation_experiment": [cfg.ablation_experiment],
         "ablation_fill_from": cfg.ablation_fill_from,
         "report_mlflow_experiment": [cfg.report_mlflow_experiment],
+        "claims_experiments": cfg.claims_experiments,
+        "claims_worlds": cfg.claims_worlds,
+        "one_at_a_time_worlds": cfg.one_at_a_time_worlds,
+        "calibration_experiment": [cfg.calibration_experiment],
     }
     for key, values in names.items():  # they name MLflow experiments, runs and folders
         for value in values:
@@ -144,6 +188,9 @@ class ReportResult:
     gif_note: str
     report_run_id: str | None
     data: RunData
+    matrix: pd.DataFrame
+    worlds: pd.DataFrame
+    calibration: pd.DataFrame
 
 
 FILES = {
@@ -154,6 +201,15 @@ FILES = {
     "ablation_md": "ablation_table.md",
     "ablation_csv": "ablation_table.csv",
     "compute_md": "compute.md",
+    "claims_md": "claims_matrix.md",
+    "claims_csv": "claims_matrix.csv",
+    "worlds_md": "one_at_a_time.md",
+    "worlds_csv": "one_at_a_time.csv",
+    "calibration_md": "calibration.md",
+    "calibration_csv": "calibration.csv",
+    "claims_png": "figures/claims_matrix.png",
+    "worlds_png": "figures/one_at_a_time.png",
+    "calibration_png": "figures/calibration.png",
     "lane_changes_png": "figures/lane_changes_train_test.png",
     "training_png": "figures/training_curves.png",
     "ablation_png": "figures/reward_ablation.png",
@@ -163,7 +219,7 @@ FILES = {
 
 
 def _stats(data: RunData, **select) -> pd.DataFrame:
-    return per_run_stats(data, data.select("test", **select))
+    return per_run_stats(data, data.select("test", world="default", **select))
 
 
 def ablation_stats(data: RunData, cfg: ReportConfig) -> pd.DataFrame:
@@ -173,9 +229,10 @@ def ablation_stats(data: RunData, cfg: ReportConfig) -> pd.DataFrame:
     so the ablation's `paper` variant usually lives in the paper_table sweep under that tag.
     Such runs fill only combinations the ablation lacks, and only its seeds when it has any.
     """
-    own = data.select("test", experiment=cfg.ablation_experiment, method=cfg.ablation_methods)
+    methods, world = cfg.ablation_methods, "default"
+    own = data.select("test", experiment=cfg.ablation_experiment, method=methods, world=world)
     fill_from = [e for e in cfg.ablation_fill_from if e != cfg.ablation_experiment]
-    fill = data.select("test", experiment=fill_from or None, method=cfg.ablation_methods)
+    fill = data.select("test", experiment=fill_from or None, method=methods, world=world)
     if not fill_from or fill.empty:
         return per_run_stats(data, own)
     have = set(zip(own["reward"], own["rules"], own["method"], strict=True))
@@ -241,6 +298,63 @@ def _ablation_markdown(cfg: ReportConfig, table) -> str:
     return "\n".join(lines) + "\n"
 
 
+CLAIMS_INTRO = (
+    "Rows: worlds (conf/world/), columns: the paper's claims. Each cell: the verdict, the "
+    "difference paired by seed (a seed's methods meet the same test laps) and its {pct} "
+    "bootstrap interval over seeds, and n. C1-C4: rule-based DQN minus DQN (C4: minus rules "
+    "only) on the test laps; C5: rule-based DQN's test lane changes minus those of its first "
+    "{early} training episodes. A claim holds when the interval lies on its side of 0, is "
+    "reversed when it lies on the other, and is not resolved otherwise (or with one seed); C2 is "
+    "a non-inferiority claim with a margin of {margin} MPH."
+)
+
+
+def _claims_markdown(cfg: ReportConfig, matrix: pd.DataFrame) -> str:
+    header, rows = claims_display(matrix, cfg.claims_worlds)
+    c2 = next(c for c in CLAIMS if c.key == "C2")
+    intro = CLAIMS_INTRO.format(
+        pct=f"{cfg.bootstrap.confidence:.0%}", early=cfg.train_episodes_in_figure, margin=c2.margin
+    )
+    lines = ["# Claims matrix: which of the paper's claims hold in which world", "", intro, ""]
+    where = ", ".join(cfg.claims_experiments)
+    lines.append(f"Source: FINISHED test runs tagged with each world, in {where}.")
+    lines += ["", to_markdown(header, rows)]
+    return "\n".join(lines) + "\n"
+
+
+def _worlds_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
+    header, rows = world_display(table)
+    pct = f"{cfg.bootstrap.confidence:.0%}"
+    lines = [
+        "# One assumption at a time: each option of the published code alone",
+        "",
+        f"From the default world, each world switches one option on. Cell: mean over seeds [{pct} "
+        "bootstrap interval]; Δ: the difference to the same method in the default world, paired "
+        f"by seed [{pct} interval]. Source: FINISHED test runs in "
+        f"{', '.join(cfg.claims_experiments)}.",
+        "",
+        to_markdown(header, rows),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _calibration_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
+    header, rows = calibration_display(table)
+    lines = [
+        "# Calibration: the baselines in each traffic setting",
+        "",
+        f"Source: FINISHED test runs of experiment `{cfg.calibration_experiment}` (no learning). "
+        "Cars in grid: traffic cars within the ego's 45-row grid (60 m ahead, 30 m behind) per "
+        "decision, the mean over the laps. Per baseline: test speed (MPH) / lane changes per lap "
+        "/ collisions per 100 km.",
+        "",
+        to_markdown(header, rows),
+    ]
+    if table.empty:
+        lines.append(f"No FINISHED `{cfg.calibration_experiment}` test runs in MLflow yet.")
+    return "\n".join(lines) + "\n"
+
+
 def _gif(cfg: ReportConfig, data: RunData, path: Path) -> tuple[Path | None, str]:
     """The test-lap clip from MLflow; returns (path or None, a sentence for the page)."""
     if not cfg.gif.enabled:
@@ -250,7 +364,7 @@ def _gif(cfg: ReportConfig, data: RunData, path: Path) -> tuple[Path | None, str
 
 
 def _html(
-    cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_note, pstats, ctable
+    cfg, data, files, paper_tbl, comparison, ablation_tbl, gif_path, gif_note, pstats, ctable, extra
 ) -> str:
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     n_train = int((data.runs["stage"] == "train").sum()) if len(data.runs) else 0
@@ -304,6 +418,34 @@ def _html(
     if not (ablation_tbl["n_seeds"].fillna(0) > 0).any():
         s.text(f"No FINISHED '{cfg.ablation_experiment}' test runs in MLflow yet.", "warn")
     s.image(files["ablation_png"], "Reward ablation, filter on vs off")
+    sections.append(s)
+    s = Section("Claims matrix")
+    c2 = next(c for c in CLAIMS if c.key == "C2")
+    s.text(CLAIMS_INTRO.format(pct=pct, early=cfg.train_episodes_in_figure, margin=c2.margin))
+    header, rows = claims_display(extra["matrix"], cfg.claims_worlds)
+    s.table(header, rows, text_cols=tuple(range(len(header))))
+    s.image(files["claims_png"], "Claims matrix: verdict and paired difference per world")
+    sections.append(s)
+    s = Section("One assumption at a time")
+    s.text(
+        "From the default world, each world switches one option of the published code on; Δ is "
+        f"the difference to the default world, paired by seed [{pct} bootstrap interval]."
+    )
+    header, rows = world_display(extra["worlds"])
+    s.table(header, rows, text_cols=(0, 1))
+    s.image(files["worlds_png"], "Each option alone: difference to the default world")
+    sections.append(s)
+    s = Section("Calibration")
+    s.text(
+        f"Experiment '{cfg.calibration_experiment}': the baselines (no learning) in each traffic "
+        "setting; cars in grid per decision, and per baseline MPH / lane changes / collisions "
+        "per 100 km."
+    )
+    header, rows = calibration_display(extra["calibration"])
+    s.table(header, rows, text_cols=(1, 2))
+    if extra["calibration"].empty:
+        s.text(f"No FINISHED '{cfg.calibration_experiment}' test runs in MLflow yet.", "warn")
+    s.image(files["calibration_png"], "Calibration: baseline speed against traffic density")
     sections.append(s)
     s = Section("A test lap")
     cls = "warn" if gif_path is None else "note"
@@ -414,6 +556,22 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
     ctable = compute_table(data.runs)
     files["compute_md"].write_text(compute_markdown(ctable))
 
+    matrix = claims_matrix(
+        data, cfg.claims_worlds, cfg.claims_experiments, boot, cfg.train_episodes_in_figure
+    )
+    files["claims_md"].write_text(_claims_markdown(cfg, matrix))
+    matrix.to_csv(files["claims_csv"], index=False)
+    figures.claims_matrix(matrix, files["claims_png"], cfg.claims_worlds, CLAIMS)
+    worlds = world_table(data, cfg.one_at_a_time_worlds, cfg.claims_experiments, boot)
+    files["worlds_md"].write_text(_worlds_markdown(cfg, worlds))
+    worlds.to_csv(files["worlds_csv"], index=False)
+    figures.world_deltas(worlds, files["worlds_png"], ABLATION_METRICS)
+    calibration = calibration_table(data, cfg.calibration_experiment)
+    files["calibration_md"].write_text(_calibration_markdown(cfg, calibration))
+    calibration.to_csv(files["calibration_csv"], index=False)
+    figures.calibration(calibration, files["calibration_png"])
+    extra = {"matrix": matrix, "worlds": worlds, "calibration": calibration}
+
     figures.lane_changes_train_test(
         data,
         files["lane_changes_png"],
@@ -443,11 +601,15 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
     if gif_path is None:
         files["gif"] = None
     files["html"].write_text(
-        _html(cfg, data, files, ptable, comparison, atable, gif_path, gif_note, pstats, ctable)
+        _html(
+            cfg, data, files, ptable, comparison, atable, gif_path, gif_note, pstats, ctable, extra
+        )
     )
     rid = _log_report_run(cfg, data.tracking_uri, out, files) if cfg.log_to_mlflow else None
     log.info("report written to %s%s", out, f" and logged to run {rid}" if rid else "")
-    return ReportResult(out, files, ptable, atable, comparison, ctable, gif_note, rid, data)
+    return ReportResult(
+        out, files, ptable, atable, comparison, ctable, gif_note, rid, data, **extra
+    )
 
 
 __all__ = [

@@ -16,15 +16,17 @@ from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 from tqdm.auto import tqdm
 
-from lcbench import tracking
+from lcbench import semantics, tracking
 from lcbench.names import (
     EPISODE_METRICS,
+    LEARNING_METHODS,
     MEAN_LANE_CHANGES,
     MEAN_SPEED,
     PERF_PREFIX,
     PERF_SHARES,
     PERF_TOTALS,
     SAFETY_RATE,
+    SEMANTICS_TAG,
     TAGS,
 )
 
@@ -41,8 +43,24 @@ PERF_COLUMNS = (
     *(f"share_{k}" for k in PERF_SHARES),
 )
 
-# Columns that identify one logical run; a repeated one (same tags) keeps only the newest.
-RUN_KEY = ("experiment", "method", "reward", "rules", "seed", "stage")
+# Columns that identify one logical run: its config (hash) in a sweep; a repeated one (a rerun
+# of the same config) keeps only the newest.
+RUN_KEY = ("experiment", "config_hash", "stage")
+# Params the report reads besides the tags: the calibration's traffic settings, the core.
+PARAM_COLUMNS = (
+    "env.traffic_density",
+    "env.traffic_speed_range",
+    "env.traffic_sees_ego",
+    "env.traffic_core",
+)
+
+
+def current_semantics(method: str | None) -> str:
+    """The semantics tag a run of this method made by today's code carries."""
+    versions = {"env": semantics.ENV}
+    if method in LEARNING_METHODS:
+        versions["learner"] = semantics.LEARNER
+    return ",".join(f"{k}={v}" for k, v in versions.items())
 
 
 def resolve_tracking_uri(uri: str | None = None) -> str:
@@ -177,8 +195,10 @@ def load_runs(
     mlflow_experiments: list[str] | None = None,
     stages: tuple[str, ...] = ("train", "test"),
     progress: bool = True,
+    any_semantics: bool = False,
 ) -> RunData:
-    """Every FINISHED lcbench run of the given stages, with its per-episode history."""
+    """Every FINISHED lcbench run of the given stages, with its per-episode history; only runs
+    computed under today's semantics versions (`lcbench.semantics`) unless `any_semantics`."""
     uri = resolve_tracking_uri(tracking_uri)
     if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
         # Reading must not create an empty store and then report that nothing ran.
@@ -205,20 +225,34 @@ def load_runs(
                     row[col] = tags.get(tag)
                 row["seed"] = _seed(row["seed"])
                 row["experiment"] = row["experiment"] or "adhoc"
+                row["world"] = row["world"] or "default"
+                row["semantics"] = tags.get(SEMANTICS_TAG)
+                for name in PARAM_COLUMNS:
+                    row[name] = run.data.params.get(name)
                 for key in SUMMARY_METRICS:
                     row[key] = run.data.metrics.get(key)
                 row.update(_train_cost(client, run) if stage == "train" else _test_cost(run))
                 rows.append(row)
-    cols = ["run_id", "experiment_id", "start_time", "run_name", *TAGS, *SUMMARY_METRICS]
-    cols += PERF_COLUMNS
+    cols = ["run_id", "experiment_id", "start_time", "run_name", *TAGS, "semantics"]
+    cols += [*PARAM_COLUMNS, *SUMMARY_METRICS, *PERF_COLUMNS]
     runs = pd.DataFrame(rows, columns=cols)
+    if not runs.empty and not any_semantics:
+        stale = runs["semantics"] != runs["method"].map(current_semantics)
+        if stale.any():
+            notes.append(
+                f"{int(stale.sum())} run(s) computed under other semantics versions than "
+                f"today's code ignored (lcbench.semantics; today: "
+                f"{current_semantics(LEARNING_METHODS[0])})."
+            )
+            runs = runs[~stale]
     if not runs.empty:
         runs = runs.sort_values("start_time")
-        dup = runs.duplicated(list(RUN_KEY), keep="last")
+        key = runs[list(RUN_KEY)].assign(config_hash=runs["config_hash"].fillna(runs["run_id"]))
+        dup = key.duplicated(keep="last")
         if dup.any():
             notes.append(
-                f"{int(dup.sum())} older duplicate run(s) with the same tags ignored "
-                "(the newest FINISHED run of each method/reward/rules/seed/stage is used)."
+                f"{int(dup.sum())} older duplicate run(s) of the same config ignored "
+                "(the newest FINISHED run of each config hash, stage and experiment is used)."
             )
             runs = runs[~dup]
         runs = runs.reset_index(drop=True)

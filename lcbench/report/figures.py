@@ -313,3 +313,153 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+VERDICT_COLORS = {
+    "holds": "#8fd19e",
+    "reversed": "#f4a3a3",
+    "not resolved": "#e8e8e8",
+    "no runs": "#ffffff",
+}
+
+
+def claims_matrix(matrix: pd.DataFrame, path: Path, worlds: list[str], claims) -> Path:
+    """Worlds x claims: each cell coloured by its verdict, with the paired difference."""
+    fig, ax = plt.subplots(figsize=(3.0 + 2.6 * len(claims), 1.2 + 0.75 * max(len(worlds), 1)))
+    ax.set_xlim(0, len(claims))
+    ax.set_ylim(0, max(len(worlds), 1))
+    ax.invert_yaxis()
+    ax.grid(False)
+    for i, world in enumerate(worlds):
+        sub = matrix[matrix["world"] == world].set_index("claim")
+        for j, claim in enumerate(claims):
+            row = sub.loc[claim.key] if claim.key in sub.index else None
+            verdict = row["verdict"] if row is not None else "no runs"
+            ax.add_patch(
+                plt.Rectangle((j, i), 1, 1, color=VERDICT_COLORS[verdict], ec="white", lw=2)
+            )
+            text = verdict
+            if row is not None and verdict != "no runs":
+                d = claim.digits
+                text += f"\n{row['difference']:+.{d}f} [{row['low']:+.{d}f}, {row['high']:+.{d}f}]"
+            ax.text(j + 0.5, i + 0.5, text, ha="center", va="center", fontsize=8.5)
+    ax.set_xticks(np.arange(len(claims)) + 0.5, [f"{c.key}\n{_wrap(c.text)}" for c in claims])
+    ax.set_yticks(np.arange(len(worlds)) + 0.5, worlds)
+    ax.xaxis.tick_top()
+    ax.tick_params(length=0, labelsize=8.5)
+    if not len(matrix) or (matrix["verdict"] == "no runs").all():
+        ax.text(
+            len(claims) / 2,
+            len(worlds) / 2,
+            "no FINISHED runs in these worlds",
+            ha="center",
+            color="#aa0000",
+            fontsize=14,
+        )
+    fig.suptitle(
+        "The paper's claims per world: paired difference over seeds [95% bootstrap]",
+        y=0.02,
+        va="bottom",
+        fontsize=10,
+    )
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    return _save(fig, path)
+
+
+def _wrap(text: str, width: int = 24) -> str:
+    words, lines, line = text.split(), [], ""
+    for w in words:
+        if len(line) + len(w) + 1 > width and line:
+            lines.append(line)
+            line = w
+        else:
+            line = f"{line} {w}".strip()
+    return "\n".join([*lines, line])
+
+
+def world_deltas(table: pd.DataFrame, path: Path, metrics, reference: str = "default") -> Path:
+    """Per metric, each world's paired difference to the reference world, per method, with
+    its bootstrap interval: what each option moves on its own."""
+    worlds = [w for w in dict.fromkeys(table["world"]) if w != reference] if len(table) else []
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(4.2 * len(metrics), 1.5 + 0.42 * max(len(worlds), 1)), sharey=True
+    )
+    axes = np.atleast_1d(axes)
+    y = np.arange(len(worlds))
+    methods = [m for m in ("dqn", "rule_dqn") if len(table) and m in set(table["method"])]
+    for ax, m in zip(axes, metrics, strict=True):
+        for k, method in enumerate(methods):
+            sub = table[table["method"] == method].set_index("world").reindex(worlds)
+            est = sub[f"{m.key}_delta"].to_numpy(float)
+            lo = est - sub[f"{m.key}_delta_lo"].to_numpy(float)
+            hi = sub[f"{m.key}_delta_hi"].to_numpy(float) - est
+            ax.errorbar(
+                est,
+                y + (k - 0.5) * 0.3,
+                xerr=np.nan_to_num(np.vstack([lo, hi])),
+                fmt="o",
+                color=_color(method),
+                label=METHOD_LABELS.get(method, method),
+                capsize=3,
+            )
+        ax.axvline(0, color="#555555", lw=1)
+        ax.set_title(f"Δ {m.label}", fontsize=10)
+    axes[0].set_yticks(y, worlds)
+    axes[0].invert_yaxis()
+    if methods:
+        axes[-1].legend(fontsize=8, loc="lower right")
+    else:
+        _no_data(axes[0], "no FINISHED runs of these worlds")
+    fig.suptitle(
+        f"Each option alone: difference to the {reference} world, paired by seed "
+        "(point: mean, bar: 95% bootstrap interval)",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def calibration(table: pd.DataFrame, path: Path, methods=("keep_lane", "rules_only", "mobil")):
+    """Each baseline's test speed against traffic density, one panel per desired-speed range,
+    solid where the traffic yields to the ego, dashed where it does not."""
+    ranges = sorted(set(table["speed_range"])) if len(table) else []
+    fig, axes = plt.subplots(
+        1, max(len(ranges), 1), figsize=(5 * max(len(ranges), 1), 4), sharey=True
+    )
+    axes = np.atleast_1d(axes)
+    for ax, speeds in zip(axes, ranges, strict=False):
+        for method in methods:
+            for sees, ls in (("True", "-"), ("False", "--")):
+                sub = table[(table["speed_range"] == speeds) & (table["method"] == method)]
+                sub = sub[sub["sees_ego"].astype(str) == sees].sort_values("density")
+                if sub.empty:
+                    continue
+                label = (
+                    f"{METHOD_LABELS.get(method, method)}{'' if sees == 'True' else ' (no yield)'}"
+                )
+                ax.plot(
+                    sub["density"],
+                    sub["avg_speed_mph"],
+                    ls=ls,
+                    marker="o",
+                    color=_color(method),
+                    label=label,
+                )
+        ax.axhline(47.0, color="#555555", lw=1, ls=":")
+        ax.set_title(f"desired speeds {speeds}", fontsize=10)
+        ax.set_xlabel("traffic density (vehicles / km / lane)")
+    axes[0].set_ylabel("test speed (MPH)")
+    if ranges:
+        axes[0].text(
+            0.02,
+            0.03,
+            "dotted: the paper's rule-based DQN, 47 MPH",
+            transform=axes[0].transAxes,
+            fontsize=8,
+        )
+        axes[-1].legend(fontsize=7)
+    else:
+        _no_data(axes[0], "no FINISHED calibration runs")
+    fig.suptitle("Calibration: what the baselines reach in each traffic setting", fontsize=11)
+    fig.tight_layout()
+    return _save(fig, path)

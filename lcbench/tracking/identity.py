@@ -38,6 +38,7 @@ NOT_HASHED = (
     "tracking",
     "progress",
     "experiment_name",
+    "world_name",  # a label: the world's options themselves are hashed
     "train.test_after",
     "train.checkpoint_every",
     "train.restart",  # what to do with a run that has no usable checkpoint
@@ -93,6 +94,7 @@ def run_labels(cfg: Config, env_name: str = "custom") -> dict[str, str]:
         "seed": str(cfg.seed),
         "env": env_name,
         "experiment": cfg.experiment_name,
+        "world": cfg.world_name,
     }
 
 
