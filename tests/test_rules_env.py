@@ -14,6 +14,7 @@ from scenes import DT, KEEP, LEFT, MPH, RIGHT, make, step
 
 from lcbench.env import LaneChangeEnv
 from lcbench.env.lane_change_env import chain_collisions
+from lcbench.env.reward import reward_params
 
 
 # --------------------------------------------------------------------------- decision timing
@@ -231,6 +232,45 @@ def test_reward_overrides_are_applied():
     env = make(reward="speed_only", reward_overrides={"penalize_illegal": True, "r_ch1": -4.0})
     _, reward, _ = step(env, LEFT, ego_lane=0, ego_speed=15.0, cars=[(40.0, 0, 15.0)])
     assert reward == pytest.approx(-4.0)
+
+
+@pytest.mark.parametrize(
+    "variant, overrides, message",
+    [
+        (
+            "nope",
+            {},
+            "reward: unknown variant 'nope'; allowed: paper, original_code, chain_collision, "
+            "no_lane_change_cost, speed_only, heavy_collision",
+        ),
+        (
+            "paper",
+            {"r_c0": 1.0},
+            "reward_overrides: unknown key 'r_c0'; allowed: charge_vetoed_requests, lambda_v, "
+            "penalize_illegal, penalize_invalid, r_ch1, r_ch2, r_ch3, r_chain, r_co, v_ref_mph",
+        ),
+        (
+            "paper",
+            {"penalize_illegal": 1},
+            "reward_overrides.penalize_illegal=1: expected true or false",
+        ),
+        ("paper", {"r_co": True}, "reward_overrides.r_co=True: expected a number"),
+        ("paper", {"r_co": "-10"}, "reward_overrides.r_co='-10': expected a number"),
+        ("paper", {"r_co": float("nan")}, "reward_overrides.r_co=nan: must be finite, |x| <= 1e6"),
+        ("paper", {"r_co": 1_000_001.0}, "reward_overrides.r_co=1000001.0: must be finite"),
+        ("paper", {"r_co": -1e6 - 1e-6}, "reward_overrides.r_co=-1000000.000001: must be finite"),
+    ],
+)
+def test_a_bad_reward_override_is_one_line_naming_it(variant, overrides, message):
+    with pytest.raises(ValueError) as caught:
+        reward_params(variant, overrides)
+    assert str(caught.value).startswith(message) and "\n" not in str(caught.value)
+
+
+def test_reward_overrides_at_the_bounds_are_accepted():
+    assert reward_params("paper", {"r_co": 1e6}).r_co == 1e6
+    assert reward_params("paper", {"r_co": -1e6, "r_ch3": 0}).r_co == -1e6
+    assert reward_params("paper", {"charge_vetoed_requests": True}).charge_vetoed_requests
 
 
 # --------------------------------------------------------------------------- the invalid window
