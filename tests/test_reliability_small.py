@@ -21,14 +21,15 @@ from lcbench.errors import ConfigError
 from lcbench.report.build import ReportConfig, build_report, check_report_config
 
 
-@pytest.mark.parametrize("name", ["../../../../outside", "a/b", "..", ".hidden", "x" * 101])
-def test_an_experiment_name_that_would_be_a_path_is_refused(tmp_path, name):
+def test_an_experiment_name_that_would_be_a_path_is_refused(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = tracking.connect(uri)
-    with pytest.raises(tracking.TrackingError, match="cannot be a folder of the artifact store"):
-        tracking.ensure_experiment(client, name, uri)
+    for name in ["../../../../outside", "a/b", "a\\b", "..", ".hidden", "x" * 101]:
+        with pytest.raises(tracking.TrackingError, match="cannot be a folder of the artifact"):
+            tracking.ensure_experiment(client, name, uri)
     assert [e.name for e in client.search_experiments()] == ["Default"]
     assert not (tmp_path / "mlartifacts").exists()
+    assert [p.name for p in tmp_path.parent.iterdir() if p.name == "outside"] == []
 
 
 @pytest.mark.parametrize(
