@@ -9,4 +9,4 @@ versions, so a change of behaviour without a bump fails, and a bump shows in rev
 """
 
 ENV = 4  # 3: joint laps resolve crashes by uid; 4: info and metrics of the sensed cars
-LEARNER = 3
+LEARNER = 4  # 4: a round's targets from one pass of the target network

@@ -158,3 +158,63 @@ def test_an_agents_checkpoint_continues_identically_in_another_slot():
         assert original.update([0]).get(0) == moved.update([1]).get(1)
     assert torch.equal(original.online.flat[0], moved.online.flat[1])
     assert original.act(*(torch.rand(1, 45, 3), torch.rand(1, 3)), [0.3]) is not None
+
+
+def test_stacked_adam_is_torchs_adam_for_each_agent():
+    """Agents 0 and 2 step five times, agent 1 sits out the first two: each agent's parameters
+    follow torch.optim.Adam on its own gradients (torch's update is an addcdiv: equal to
+    rounding), and an agent that sits out does not move."""
+    from lcbench.agents.optim import StackedAdam
+
+    g = torch.Generator().manual_seed(0)
+    start = torch.randn(3, 50, generator=g)
+    flat = start.clone()
+    adam = StackedAdam(flat, lr=0.01)
+    stock = [torch.nn.Parameter(start[k].clone()) for k in range(3)]
+    optimizers = [torch.optim.Adam([p], lr=0.01) for p in stock]
+    for step in range(5):
+        grad = torch.randn(3, 50, generator=g)
+        mask = torch.tensor([True, step >= 2, True])
+        adam.step(grad, mask)
+        for k in range(3):
+            if mask[k]:
+                stock[k].grad = grad[k].clone()
+                optimizers[k].step()
+        if step == 1:
+            assert torch.equal(flat[1], start[1])
+    for k in range(3):
+        torch.testing.assert_close(flat[k], stock[k].detach(), rtol=1e-6, atol=1e-7)
+
+
+def test_a_round_of_16_single_transition_steps_is_the_published_codes_replay():
+    """updates_per_decision=16, update_batch=1: one draw of 16, then 16 Adam steps of one
+    transition each on the online network, every target from the target network fixed for the
+    round (written out here with the module, torch.optim.Adam and plain arithmetic)."""
+    cfg = AgentConfig(memory_size=100, updates_per_decision=16, update_batch=1)
+    learner = DQNLearner(cfg, seeds=[3])
+    draw = stream(1)
+    for _ in range(40):
+        learner.store(draw(), [0])
+    state = learner.replay_rng[0].get_state()
+    batch = learner.memory.sample(learner.memory.ready(), learner.replay_rng)
+    learner.replay_rng[0].set_state(state)
+    net, target = learner.online.to_net(0), learner.target.to_net(0)
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    losses = []
+    for i in range(16):
+        with torch.no_grad():
+            next_q = target(batch.next_grid[0, i : i + 1], batch.next_ego[0, i : i + 1]).max(-1)
+        y = batch.reward[0, i] + 0.9 * (~batch.terminated[0, i]) * next_q.values[0]
+        q = net(batch.grid[0, i : i + 1], batch.ego[0, i : i + 1])[0, batch.action[0, i]]
+        loss = (q - y) ** 2
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss))
+    mean_loss = learner.update([0])[0]
+    assert mean_loss == pytest.approx(sum(losses) / 16, rel=1e-4)
+    for name, value in net.state_dict().items():
+        torch.testing.assert_close(
+            learner.online.to_net(0).state_dict()[name], value, rtol=1e-4, atol=1e-6
+        )
+    assert learner.updates == [16] and learner.target_counter == [1]

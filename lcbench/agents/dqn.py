@@ -119,7 +119,13 @@ class DQNLearner:
         batch = self.memory.sample(ready, self.replay_rng)
         steps = self.cfg.updates_per_decision
         size = self.cfg.batch_size // steps
-        losses = sum(self._step(batch.slice(i * size, (i + 1) * size), ready) for i in range(steps))
+        targets = self._targets(batch)  # the target network is fixed for the whole round
+        losses = sum(
+            self._step(
+                batch.slice(i * size, (i + 1) * size), targets[:, i * size : (i + 1) * size], ready
+            )
+            for i in range(steps)
+        )
         stepped = ready.nonzero().flatten().tolist()
         due = torch.zeros(len(self), dtype=torch.bool)
         for agent in stepped:
@@ -134,15 +140,19 @@ class DQNLearner:
         values = (losses / steps).tolist()
         return {agent: values[agent] for agent in stepped}
 
-    def _step(self, batch: Transitions, ready: torch.Tensor) -> torch.Tensor:
+    @torch.no_grad()
+    def _targets(self, batch: Transitions) -> torch.Tensor:
+        """TD(0) targets (K, B) of a drawn batch, from one pass of the target network (it does
+        not change within a round, so a round's steps share it)."""
+        next_q = self.target(batch.next_grid, batch.next_ego).max(-1).values
+        return td0_return_estimate(
+            self.cfg.gamma, next_q, batch.reward, terminated=batch.terminated
+        )
+
+    def _step(self, batch: Transitions, target: torch.Tensor, ready: torch.Tensor) -> torch.Tensor:
         """One gradient step of the ready agents on their batch; each agent's loss (K,)."""
         q = self.online(batch.grid, batch.ego)
         q = q.gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
-        with torch.no_grad():
-            next_q = self.target(batch.next_grid, batch.next_ego).max(-1).values
-            target = td0_return_estimate(
-                self.cfg.gamma, next_q, batch.reward, terminated=batch.terminated
-            )
         loss = distance_loss(q, target, "l2").mean(-1)  # (K,): each agent's mean over its batch
         params = list(self.online.params.values())
         grads = torch.autograd.grad(loss[ready].sum(), params)

@@ -34,6 +34,9 @@ class StackedAdam:
             self._step(mask.nonzero().flatten(), grad)
 
     def _step(self, rows, grad: torch.Tensor) -> None:
+        """Every agent (rows a slice) works in place; a subset works on gathered copies. The
+        arithmetic is the same either way, operation for operation."""
+        everyone = isinstance(rows, slice)
         g = grad[rows]
         self.steps[rows] += 1
         steps = self.steps[rows]
@@ -41,8 +44,12 @@ class StackedAdam:
         v = self.exp_avg_sq[rows].mul_(self.beta2).addcmul_(g, g, value=1 - self.beta2)
         step_size = (self.lr / (1 - self.beta1**steps)).to(g.dtype)
         correction2_sqrt = (1 - self.beta2**steps).sqrt().to(g.dtype)
-        denom = (v.sqrt() / correction2_sqrt).add_(self.eps)
-        self.params[rows] = self.params[rows] - m / denom * step_size
+        denom = v.sqrt().div_(correction2_sqrt).add_(self.eps)
+        update = torch.div(m, denom).mul_(step_size)
+        if everyone:  # m and v are the state itself
+            self.params.sub_(update)
+            return
+        self.params[rows] = self.params[rows] - update
         self.exp_avg[rows] = m
         self.exp_avg_sq[rows] = v
 
