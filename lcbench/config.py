@@ -10,6 +10,7 @@ together. Each refusal is a one-line `ConfigError` naming the dotted key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -122,9 +123,12 @@ def validate(cfg: Config) -> Config:
         )
     for key in ("staged_decays", "staged_floors"):
         for stage in getattr(agent.epsilon, key):
-            if len(stage) != 2 or not 0 <= stage[1] <= 1 or stage[0] < 0:
+            finite = len(stage) == 2 and all(math.isfinite(v) for v in stage)
+            if not finite or not 0 <= stage[1] <= 1 or not 0 <= stage[0] <= 100_000:
                 fail(
-                    f"agent.epsilon.{key}", stage, "expected [until episode >= 0, value in [0, 1]]"
+                    f"agent.epsilon.{key}",
+                    stage,
+                    "expected [until episode in 0 .. 100000, value in [0, 1]]",
                 )
     if agent.memory_size < agent.batch_size:
         fail("agent.memory_size", agent.memory_size, "smaller than a batch")

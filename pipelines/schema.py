@@ -20,7 +20,17 @@ from lcbench.report.build import ReportConfig
 class ReproduceConfig:
     """`python -m pipelines.reproduce`: which sweeps, how many jobs, then the report."""
 
-    experiments: list[str] = field(default_factory=lambda: ["paper_table", "reward_ablation"])
+    # in this order: the paper's table first (its runs are the default world of the claims)
+    experiments: list[str] = field(
+        default_factory=lambda: [
+            "paper_table",
+            "calibration",
+            "one_at_a_time",
+            "claims",
+            "reward_ablation",
+            "claims_code",
+        ]
+    )
     jobs: int = -1  # parallel training jobs (joblib); -1: one per core
     seeds_per_job: int | None = None  # seeds trained together per job; None: all (cores busy)
     launcher: str = "joblib"  # any conf/hydra/launcher option, e.g. submitit_slurm

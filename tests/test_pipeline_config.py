@@ -80,7 +80,17 @@ def test_paper_defaults():
 
 
 def test_experiments_compose_with_their_sweeps():
-    for name in ("paper_table", "reward_ablation", "smoke"):
+    for name in (
+        "paper_table",
+        "reward_ablation",
+        "smoke",
+        "calibration",
+        "claims",
+        "claims_code",
+        "one_at_a_time",
+        "smoke_claims",
+        "smoke_calibration",
+    ):
         with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
             cfg = compose("config", overrides=[f"experiment={name}"], return_hydra_config=True)
         assert cfg.experiment_name == name
@@ -112,11 +122,35 @@ def test_experiments_compose_with_their_sweeps():
         ("train.episodes=0", ConfigError, "train.episodes=0: must be in [1, 100000]", None, None),
         ("env.reward=nope", ConfigError, "env.reward='nope': expected one of paper", None, None),
         ("env.lanes_count=4", ConfigError, "env.lanes_count=4: only 3 is supported", None, None),
+        (
+            "agent.epsilon.staged_floors=[[inf,0.3]]",
+            ConfigError,
+            "agent.epsilon.staged_floors=[inf, 0.3]: expected [until episode in 0 .. 100000",
+            None,
+            None,
+        ),
+        (
+            "agent.epsilon.staged_decays=[[1e400,0.9]]",
+            ConfigError,
+            "agent.epsilon.staged_decays=[inf, 0.9]",
+            None,
+            None,
+        ),
+        (
+            "env.traffic_sees_ego=false",
+            None,
+            None,
+            None,
+            None,
+        ),
     ],
 )
 def test_bad_values_fail_at_composition(override, error, message, cause, cause_message):
     """Each bad value fails with its own exception type and the message naming the key (the
     schema's, Hydra's or lcbench's own check), not just any config error."""
+    if error is None:  # a good value beside them: composes
+        _compose(override)
+        return
     with pytest.raises(error, match=re.escape(message)) as info:
         _compose(override)
     assert type(info.value) is error, repr(info.value)  # not a subclass standing in for it

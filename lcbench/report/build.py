@@ -83,7 +83,7 @@ class ReportConfig:
     # The claims matrix and the one-at-a-time table: worlds (conf/world/) found by their tag
     # in these experiments' test runs (the default world's runs are the paper table's).
     claims_experiments: list[str] = field(
-        default_factory=lambda: ["paper_table", "claims", "one_at_a_time"]
+        default_factory=lambda: ["paper_table", "claims", "claims_code", "one_at_a_time"]
     )
     claims_worlds: list[str] = field(
         default_factory=lambda: [
