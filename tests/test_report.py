@@ -371,6 +371,45 @@ def test_paper_markdown_and_latex(report):
     assert tex.count(r"\\") == 5 + 1
 
 
+def test_iqm_columns_and_their_stratified_intervals(report):
+    """With 3 seeds the IQM trims nothing (a quarter of 3 is under one seed): it is the mean of
+    the per-seed numbers; its interval over seeds lies within them, its interval over episodes
+    moves only where a seed's test episodes differ."""
+    rows = {r["method"]: r for r in _rows(report.out_dir / "paper_table.csv")}
+    for method in ("dqn", "rule_dqn"):
+        for key in ("avg_speed_mph", "lane_changes", "safety_rate", "collisions_per_100km"):
+            per_seed = [_by_hand(method, s)[key] for s in SEEDS]
+            row = rows[method]
+            assert float(row[f"{key}_iqm"]) == pytest.approx(np.mean(per_seed)), (method, key)
+            low, high = float(row[f"{key}_iqm_lo"]), float(row[f"{key}_iqm_hi"])
+            iqm = float(row[f"{key}_iqm"])
+            assert min(per_seed) - 1e-12 <= low <= iqm <= high <= max(per_seed) + 1e-12
+            assert float(row[f"{key}_iqm_ep_lo"]) <= iqm <= float(row[f"{key}_iqm_ep_hi"])
+    dqn, ro = rows["dqn"], rows["rules_only"]
+    assert float(dqn["avg_speed_mph_iqm_lo"]) < 41.0 < float(dqn["avg_speed_mph_iqm_hi"])
+    assert float(dqn["avg_speed_mph_iqm_ep_lo"]) < 41.0 < float(dqn["avg_speed_mph_iqm_ep_hi"])
+    # rules only never crashes: no resample of its episodes or seeds can move its safety
+    assert float(ro["safety_rate_iqm_ep_lo"]) == float(ro["safety_rate_iqm_ep_hi"]) == 1.0
+    assert rows["keep_lane"]["avg_speed_mph_iqm"] == ""  # no runs
+
+
+def test_probability_of_improvement_per_metric(report):
+    """Rule-based DQN is faster, changes lanes less, is safer and collides less than DQN on
+    every pair of seeds of the fixture: 1.0 on each metric, and no resample changes that."""
+    poi = {r["metric"]: r for r in _rows(report.out_dir / "paper_improvement.csv")}
+    assert list(poi) == ["avg_speed_mph", "lane_changes", "safety_rate", "collisions_per_100km"]
+    assert [poi[k]["better"] for k in poi] == ["higher", "lower", "higher", "lower"]
+    for r in poi.values():
+        assert float(r["poi"]) == float(r["poi_lo"]) == float(r["poi_hi"]) == 1.0
+        assert int(r["n"]) == int(r["n_baseline"]) == 3
+    md = (report.out_dir / "paper_table.md").read_text()
+    assert "## IQM and probability of improvement" in md
+    assert "| P(Rule-based DQN better than DQN) | 3 vs 3 | 1.00 [1.00, 1.00] |" in md
+    assert "| DQN | 3 | 41.0 [" in md.split("## IQM")[1]  # the IQM line of DQN
+    page = (report.out_dir / "index.html").read_text()
+    assert "interquartile mean" in page and "P(Rule-based DQN better than DQN)" in page
+
+
 def test_comparison_intervals(report):
     d = report.comparison.diffs
     assert report.comparison.paired and report.comparison.n == 3
@@ -458,7 +497,9 @@ def test_empty_store_reports_missing_data(tmp_path):
     )
     res = build_report(cfg)
     md = (res.out_dir / "paper_table.md").read_text()
-    assert "not computed" in md and md.count("no runs") == 5 * 4
+    table, iqm = md.split("## IQM")
+    assert "not computed" in table and table.count("no runs") == 5 * 4
+    assert iqm.count("no runs") == 5 * 4 + 4  # every method and the probability of improvement
     page = (res.out_dir / "index.html").read_text()
     assert "No FINISHED 'reward_ablation' test runs" in page
     assert not (res.out_dir / "figures" / "test_lap.gif").exists()
@@ -567,5 +608,11 @@ def test_report_is_deterministic(store, report, tmp_path):
         gif=GifConfig(enabled=False),
     )
     again = build_report(cfg)
-    for rel in ("paper_table.csv", "paper_table.md", "paper_table.tex", "ablation_table.csv"):
+    for rel in (
+        "paper_table.csv",
+        "paper_table.md",
+        "paper_table.tex",
+        "paper_improvement.csv",
+        "ablation_table.csv",
+    ):
         assert (again.out_dir / rel).read_bytes() == (report.out_dir / rel).read_bytes(), rel

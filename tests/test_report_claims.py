@@ -182,6 +182,33 @@ def test_the_claims_matrix_verdicts_and_differences(data):
     assert {verdicts["absent", c] for c in ("C1", "C2", "C3", "C4", "C5")} == {"no runs"}
 
 
+def test_the_claims_matrix_probability_of_improvement(data):
+    """P(a seed of the claim's side does better than a seed of the other, in the claim's
+    direction), counted over every pair of the 4 x 4 seeds of VALUES, ties half."""
+    matrix = claims.claims_matrix(data, ["default", "hostile", "absent"], EXPERIMENTS, BOOT)
+    by_hand = {
+        ("default", "C1"): 1.0,  # safety 1.0 against 0.8 .. 0.5
+        ("default", "C2"): (6 + 4 / 2) / 16,  # speeds 40 + s on both sides: 6 wins, 4 ties
+        ("default", "C3"): 1.0,  # 10 + s lane changes against 30, fewer is better
+        ("default", "C4"): (1 + 2 / 2) / 16,  # 40 + i > 42 + j once, equal twice
+        ("default", "C5"): 1.0,
+        ("hostile", "C1"): (0.5 + 0 + 0.5 + 0) / 4,  # safety 1, .8, 1, .6 against 1.0
+        ("hostile", "C2"): 0.0,
+        ("hostile", "C3"): 0.0,
+    }
+    for (world, claim), expected in by_hand.items():
+        r = row(matrix, world, claim)
+        assert r["poi"] == pytest.approx(expected), (world, claim)
+        assert 0.0 <= r["poi_low"] <= r["poi"] <= r["poi_high"] <= 1.0, (world, claim)
+    c2 = row(matrix, "default", "C2")
+    assert c2["poi_low"] < 0.5 < c2["poi_high"]  # a real interval from resampled seeds
+    assert np.isnan(row(matrix, "absent", "C1")["poi"])
+    header, rows = claims.claims_display(matrix, ["default", "hostile"])
+    assert header[1:3] == ["C1: Rule-based DQN is safer than DQN", "C1: P(improvement)"]
+    assert rows[0][2] == "1.00 [1.00, 1.00]" and rows[1][2].startswith("0.25 [")
+    assert rows[1][-1] == "no runs"  # hostile C5: no early training
+
+
 @pytest.mark.parametrize(
     "sign, low, high, margin, expected",
     [
@@ -240,6 +267,9 @@ def test_the_report_writes_the_new_sections(store, tmp_path):
     result = build_report(cfg)
     md = (result.out_dir / "claims_matrix.md").read_text()
     assert "| hostile | not resolved: −" not in md and "| hostile | not resolved: -0.15" in md
+    assert "| C1: P(improvement) |" in md and "(n=4) | 0.25 [" in md
+    csv_header = result.files["claims_csv"].read_text().splitlines()[0]
+    assert csv_header.endswith(",verdict,poi,poi_low,poi_high")
     assert json.dumps(sorted(result.matrix["world"].unique())) == '["default", "hostile"]'
     for key in ("claims_png", "worlds_png", "calibration_png", "calibration_md", "worlds_csv"):
         assert result.files[key].exists(), key

@@ -42,10 +42,13 @@ from lcbench.report.tables import (
     ablation_display,
     ablation_table,
     compare_rule_dqn,
+    improvement,
     paper_display,
     paper_table,
     per_run_stats,
     per_seed_display,
+    robust_display,
+    robust_table,
     to_latex,
     to_markdown,
 )
@@ -191,6 +194,8 @@ class ReportResult:
     matrix: pd.DataFrame
     worlds: pd.DataFrame
     calibration: pd.DataFrame
+    robust: pd.DataFrame | None = None  # IQM per method and metric (tables.robust_table)
+    improvement: pd.DataFrame | None = None  # P(rule-based DQN better than DQN) per metric
 
 
 FILES = {
@@ -198,6 +203,7 @@ FILES = {
     "paper_csv": "paper_table.csv",
     "paper_tex": "paper_table.tex",
     "paper_seeds_csv": "paper_table_per_seed.csv",
+    "improvement_csv": "paper_improvement.csv",
     "ablation_md": "ablation_table.md",
     "ablation_csv": "ablation_table.csv",
     "compute_md": "compute.md",
@@ -251,7 +257,26 @@ def ablation_stats(data: RunData, cfg: ReportConfig) -> pd.DataFrame:
     return per_run_stats(data, pd.concat([own, fill], ignore_index=True))
 
 
-def _paper_markdown(cfg: ReportConfig, table, comparison, stats) -> str:
+ROBUST_INTRO = (
+    "The RL evaluation literature's statistics (Agarwal et al., NeurIPS 2021): per method the "
+    "interquartile mean (IQM: the mean of the middle 50%) over seeds of the same per-seed "
+    "numbers, then two {pct} stratified bootstrap intervals ({n} resamples, scipy): the first "
+    "resamples the seeds, the second each seed's test episodes within that seed (the seeds are "
+    "the strata). Last line: the probability of improvement, P(a seed of rule-based DQN does "
+    "better than a seed of DQN) over every pair of seeds, ties counting half, better meaning "
+    "faster, safer, fewer lane changes and fewer collisions; its interval resamples each "
+    "method's seeds on their own."
+)
+
+
+def _robust_markdown(cfg: ReportConfig, robust, poi) -> list[str]:
+    header, rows = robust_display(robust, poi)
+    pct = f"{cfg.bootstrap.confidence:.0%}"
+    intro = ROBUST_INTRO.format(pct=pct, n=cfg.bootstrap.n_resamples)
+    return ["## IQM and probability of improvement", "", intro, "", to_markdown(header, rows)]
+
+
+def _paper_markdown(cfg: ReportConfig, table, comparison, stats, robust, poi) -> str:
     header, rows = paper_display(table)
     pct = f"{cfg.bootstrap.confidence:.0%}"
     lines = [
@@ -268,6 +293,7 @@ def _paper_markdown(cfg: ReportConfig, table, comparison, stats) -> str:
         to_markdown(header, rows),
         comparison.line,
         "",
+        *_robust_markdown(cfg, robust, poi),
     ]
     if stats.empty:
         lines.append("No FINISHED test runs found for this experiment; nothing is estimated.")
@@ -305,7 +331,11 @@ CLAIMS_INTRO = (
     "only) on the test laps; C5: rule-based DQN's test lane changes minus those of its first "
     "{early} training episodes. A claim holds when the interval lies on its side of 0, is "
     "reversed when it lies on the other, and is not resolved otherwise (or with one seed); C2 is "
-    "a non-inferiority claim with a margin of {margin} MPH."
+    "a non-inferiority claim with a margin of {margin} MPH. P(improvement) (Agarwal et al., "
+    "NeurIPS 2021): the probability that a seed of the claim's side does better than a seed of "
+    "the other in the claim's direction, over every pair of the same seeds, ties counting half "
+    "(C2's margin plays no part), [{pct} stratified bootstrap interval, each side's seeds "
+    "resampled on their own]."
 )
 
 
@@ -386,6 +416,9 @@ def _html(
     header, rows = paper_display(paper_tbl)
     s.table(header, rows, paper_cols={i for i, h in enumerate(header) if h == "Paper"})
     s.text(comparison.line, "verdict")
+    s.text(ROBUST_INTRO.format(pct=pct, n=cfg.bootstrap.n_resamples))
+    header, rows = robust_display(extra["robust"], extra["improvement"])
+    s.table(header, rows)
     for note in data.notes:
         s.text(note, "note")
     sections.append(s)
@@ -528,6 +561,9 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
 
     pstats = _stats(data, experiment=cfg.paper_experiment, reward=cfg.paper_reward)
     ptable = paper_table(pstats, boot, methods=cfg.methods)
+    robust = robust_table(data, pstats, boot, methods=cfg.methods)
+    poi = improvement(pstats, boot)
+    ptable = ptable.merge(robust.drop(columns=["label", "n_seeds"]), on="method", how="left")
     comparison = compare_rule_dqn(pstats, boot)
     for rec in pstats[pstats["summary_mismatch"].astype(bool)].to_dict("records"):
         data.notes.append(
@@ -535,8 +571,9 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
             f"summaries disagree with its episodes ({rec['summary_mismatch']}); the table uses "
             "the episodes."
         )
-    files["paper_md"].write_text(_paper_markdown(cfg, ptable, comparison, pstats))
+    files["paper_md"].write_text(_paper_markdown(cfg, ptable, comparison, pstats, robust, poi))
     ptable.to_csv(files["paper_csv"], index=False)
+    poi.to_csv(files["improvement_csv"], index=False)
     pstats.sort_values(["method", "seed"]).to_csv(files["paper_seeds_csv"], index=False)
     header, rows = paper_display(ptable)
     files["paper_tex"].write_text(
@@ -571,6 +608,7 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
     calibration.to_csv(files["calibration_csv"], index=False)
     figures.calibration(calibration, files["calibration_png"])
     extra = {"matrix": matrix, "worlds": worlds, "calibration": calibration}
+    extra |= {"robust": robust, "improvement": poi}
 
     figures.lane_changes_train_test(
         data,

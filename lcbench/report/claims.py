@@ -19,6 +19,7 @@ import pandas as pd
 from lcbench.names import METHOD_LABELS
 from lcbench.report.bootstrap import Interval, bootstrap_ci
 from lcbench.report.data import RunData
+from lcbench.report.robust import poi_interval
 from lcbench.report.tables import ABLATION_METRICS, BootstrapConfig, cell, per_run_stats
 
 HOLDS, REVERSED, UNRESOLVED, NO_DATA = "holds", "reversed", "not resolved", "no runs"
@@ -114,17 +115,32 @@ def early_training_lane_changes(
     return pd.Series(out, dtype=float)
 
 
+def _claim_sides(claim: Claim, stats: pd.DataFrame, early: pd.Series):
+    """Per seed, the claim's two sides over the seeds that have both, and those seeds."""
+    a = _by_seed(stats, claim.method, claim.metric)
+    b = early if claim.baseline is None else _by_seed(stats, claim.baseline, claim.metric)
+    seeds = sorted(set(a.dropna().index) & set(b.dropna().index))
+    return a.loc[seeds].to_numpy(float), b.loc[seeds].to_numpy(float), seeds
+
+
 def claim_difference(
     claim: Claim, stats: pd.DataFrame, early: pd.Series, boot: BootstrapConfig
 ) -> tuple[Interval, list[int]]:
     """The paired difference of a claim over the seeds that have both sides."""
-    a = _by_seed(stats, claim.method, claim.metric)
-    b = early if claim.baseline is None else _by_seed(stats, claim.baseline, claim.metric)
-    seeds = sorted(set(a.dropna().index) & set(b.dropna().index))
+    a, b, seeds = _claim_sides(claim, stats, early)
     if not seeds:
         return Interval(float("nan"), float("nan"), float("nan"), 0), []
-    diff = a.loc[seeds].to_numpy(float) - b.loc[seeds].to_numpy(float)
-    return bootstrap_ci(diff, **boot.kwargs()), seeds
+    return bootstrap_ci(a - b, **boot.kwargs()), seeds
+
+
+def claim_improvement(
+    claim: Claim, stats: pd.DataFrame, early: pd.Series, boot: BootstrapConfig
+) -> Interval:
+    """The probability that a seed of the claim's side improves on a seed of the other in the
+    claim's direction (Agarwal et al.; ties half, every pair of the same seeds as the
+    difference; C2's margin plays no part), with its stratified bootstrap interval."""
+    a, b, _ = _claim_sides(claim, stats, early)
+    return poi_interval(a, b, sign=claim.sign, **boot.kwargs())
 
 
 def claims_matrix(
@@ -141,6 +157,7 @@ def claims_matrix(
         early = early_training_lane_changes(data, world, experiments, "rule_dqn", early_episodes)
         for claim in CLAIMS:
             iv, seeds = claim_difference(claim, stats, early, boot)
+            poi = claim_improvement(claim, stats, early, boot)
             rows.append(
                 {
                     "world": world,
@@ -152,6 +169,9 @@ def claims_matrix(
                     "n_seeds": iv.n,
                     "seeds": ",".join(str(s) for s in seeds),
                     "verdict": verdict(iv, claim),
+                    "poi": poi.estimate,
+                    "poi_low": poi.low,
+                    "poi_high": poi.high,
                 }
             )
     return pd.DataFrame(
@@ -166,6 +186,9 @@ def claims_matrix(
             "n_seeds",
             "seeds",
             "verdict",
+            "poi",
+            "poi_low",
+            "poi_high",
         ],
     )
 
@@ -185,14 +208,25 @@ def claim_cell(row: dict) -> str:
     )
 
 
+def poi_cell(row: dict) -> str:
+    if row["verdict"] == NO_DATA or math.isnan(row["poi"]):
+        return NO_DATA
+    return f"{row['poi']:.2f} [{row['poi_low']:.2f}, {row['poi_high']:.2f}]"
+
+
 def claims_display(matrix: pd.DataFrame, worlds: list[str]) -> tuple[list[str], list[list[str]]]:
-    header = ["World", *(f"{c.key}: {c.text}" for c in CLAIMS)]
+    """Per world: each claim's cell, then its probability of improvement."""
+    header = ["World"]
+    for c in CLAIMS:
+        header += [f"{c.key}: {c.text}", f"{c.key}: P(improvement)"]
     rows = []
     for world in worlds:
         sub = matrix[matrix["world"] == world].set_index("claim")
-        rows.append(
-            [world, *(claim_cell(sub.loc[c.key].to_dict() | {"claim": c.key}) for c in CLAIMS)]
-        )
+        out = [world]
+        for c in CLAIMS:
+            row = sub.loc[c.key].to_dict() | {"claim": c.key}
+            out += [claim_cell(row), poi_cell(row)]
+        rows.append(out)
     return header, rows
 
 

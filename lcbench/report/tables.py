@@ -27,20 +27,24 @@ from lcbench.report.bootstrap import (
     unpaired_difference_ci,
 )
 from lcbench.report.data import RunData
+from lcbench.report.robust import iqm_over_episodes, iqm_over_runs, poi_interval
 
 
 @dataclass(frozen=True)
 class Metric:
+    """`better`: +1 when higher is better, -1 when lower is (what "improves" means)."""
+
     key: str
     label: str
     digits: int
+    better: int = +1
 
 
 METRICS = (
     Metric("avg_speed_mph", "Average speed (MPH)", 1),
-    Metric("lane_changes", "Lane changes / episode", 2),
+    Metric("lane_changes", "Lane changes / episode", 2, better=-1),
     Metric("safety_rate", "Safety rate", 2),
-    Metric("collisions_per_100km", "Collisions / 100 km", 2),
+    Metric("collisions_per_100km", "Collisions / 100 km", 2, better=-1),
 )
 ABLATION_METRICS = (*METRICS, Metric("chain_collisions", "Chain collisions / episode", 2))
 
@@ -65,6 +69,38 @@ class BootstrapConfig:
         return {"confidence": self.confidence, "n_resamples": self.n_resamples, "seed": self.seed}
 
 
+def _per_100km(a: np.ndarray) -> np.ndarray:
+    collisions, metres = a[0].sum(axis=-1), a[1].sum(axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(metres > 0, collisions / metres * 100_000.0, np.nan)
+
+
+# A run's score on each table metric from its test episodes: the per-episode metrics it needs
+# and how an (inputs, ..., episodes) array of them reduces over its last axis. per_run_stats
+# and the IQM's resampling of episodes (robust_table) both reduce with these.
+EPISODE_SCORES = {
+    "avg_speed_mph": (("avg_speed_mph",), lambda a: a[0].mean(axis=-1)),
+    "lane_changes": (("lane_changes",), lambda a: a[0].mean(axis=-1)),
+    "safety_rate": (("collisions",), lambda a: (a[0] == 0).mean(axis=-1)),
+    "collisions_per_100km": (("collisions", "distance_m"), _per_100km),
+}
+
+
+def episode_inputs(ep: pd.DataFrame, key: str) -> np.ndarray:
+    """The (inputs, episodes) array behind metric `key` of one run: the episodes that logged
+    every input (none: shape (inputs, 0))."""
+    columns, _ = EPISODE_SCORES[key]
+    if not all(c in ep.columns for c in columns):
+        return np.empty((len(columns), 0))
+    values = ep[list(columns)].astype(float).dropna()
+    return values.to_numpy().T
+
+
+def episode_score(ep: pd.DataFrame, key: str) -> float:
+    inputs = episode_inputs(ep, key)
+    return float(EPISODE_SCORES[key][1](inputs)) if inputs.shape[-1] else float("nan")
+
+
 def per_run_stats(data: RunData, runs: pd.DataFrame) -> pd.DataFrame:
     """One row per test run: its episodes reduced to the table's metrics.
 
@@ -78,22 +114,11 @@ def per_run_stats(data: RunData, runs: pd.DataFrame) -> pd.DataFrame:
         row = {k: run[k] for k in ("run_id", "experiment", "method", "reward", "rules", "seed")}
         row["n_episodes"] = len(ep)
 
-        def col(name, ep=ep):
-            return ep[name].astype(float) if name in ep.columns else pd.Series(dtype=float)
-
-        speed, lanes, coll = col("avg_speed_mph"), col("lane_changes"), col("collisions")
-        dist, chain = col("distance_m"), col("chain_collisions")
-        row["avg_speed_mph"] = speed.mean() if speed.notna().any() else _summary(run, MEAN_SPEED)
-        row["lane_changes"] = (
-            lanes.mean() if lanes.notna().any() else _summary(run, MEAN_LANE_CHANGES)
-        )
-        row["safety_rate"] = (
-            (coll.dropna() == 0).mean() if coll.notna().any() else _summary(run, SAFETY_RATE)
-        )
-        total_km = dist.sum() / 1000.0 if dist.notna().any() else float("nan")
-        row["collisions_per_100km"] = (
-            coll.sum() / total_km * 100.0 if coll.notna().any() and total_km > 0 else float("nan")
-        )
+        for key in EPISODE_SCORES:
+            row[key] = episode_score(ep, key)
+            if math.isnan(row[key]) and key in _SUMMARY_KEY:
+                row[key] = _summary(run, _SUMMARY_KEY[key])
+        chain = ep.get("chain_collisions", pd.Series(dtype=float)).astype(float)
         row["chain_collisions"] = chain.mean() if chain.notna().any() else float("nan")
         row["summary_mismatch"] = _mismatch(run, row)
         rows.append(row)
@@ -106,6 +131,9 @@ _SUMMARY_OF = {
     MEAN_SPEED: "avg_speed_mph",
     MEAN_LANE_CHANGES: "lane_changes",
 }
+
+
+_SUMMARY_KEY = {col: key for key, col in _SUMMARY_OF.items()}
 
 
 def _mismatch(run: dict, row: dict) -> str:
@@ -158,6 +186,49 @@ def paper_table(stats: pd.DataFrame, boot: BootstrapConfig, methods=METHODS) -> 
         if m.key in PAPER_VALUES["dqn"]:  # the paper gives no collision distance
             cols.append(f"paper_{m.key}")
     return pd.DataFrame(rows).reindex(columns=cols)
+
+
+def robust_table(
+    data: RunData, stats: pd.DataFrame, boot: BootstrapConfig, methods=METHODS
+) -> pd.DataFrame:
+    """Per method and metric, Agarwal et al.'s interquartile mean over seeds of the runs' scores
+    (`_iqm`), its stratified bootstrap interval over seeds (`_iqm_lo`/`_hi`: runs resampled) and
+    over episodes (`_iqm_ep_lo`/`_hi`: each run's test laps resampled within the run)."""
+    rows = []
+    for method in [*methods, *sorted(set(stats["method"].dropna()) - set(methods))]:
+        sub = stats[stats["method"] == method]
+        row = {"method": method, "label": METHOD_LABELS.get(method, method)}
+        row["n_seeds"] = int(sub["seed"].nunique()) if len(sub) else 0
+        for m in METRICS:
+            runs = iqm_over_runs(sub[m.key].to_numpy(dtype=float), **boot.kwargs())
+            laps = [episode_inputs(data.episodes_of([rid]), m.key) for rid in sub["run_id"]]
+            episodes = iqm_over_episodes(laps, EPISODE_SCORES[m.key][1], **boot.kwargs())
+            row[f"{m.key}_iqm"], row[f"{m.key}_iqm_lo"] = runs.estimate, runs.low
+            row[f"{m.key}_iqm_hi"] = runs.high
+            row[f"{m.key}_iqm_ep_lo"], row[f"{m.key}_iqm_ep_hi"] = episodes.low, episodes.high
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+IMPROVEMENT_COLUMNS = ["metric", "label", "better", "poi", "poi_lo", "poi_hi", "n", "n_baseline"]
+
+
+def improvement(
+    stats: pd.DataFrame, boot: BootstrapConfig, method="rule_dqn", baseline="dqn"
+) -> pd.DataFrame:
+    """Per metric, the probability that a seed of `method` improves on a seed of `baseline`
+    (higher, or lower where lower is better; ties half) with its stratified bootstrap interval
+    (each method's seeds resampled on their own)."""
+    a = stats[stats["method"] == method].groupby("seed").first()
+    b = stats[stats["method"] == baseline].groupby("seed").first()
+    rows = []
+    for m in METRICS:
+        x = a[m.key].to_numpy(dtype=float) if len(a) else np.array([])
+        y = b[m.key].to_numpy(dtype=float) if len(b) else np.array([])
+        iv = poi_interval(x, y, sign=m.better, **boot.kwargs())
+        better = "higher" if m.better > 0 else "lower"
+        rows.append([m.key, m.label, better, iv.estimate, iv.low, iv.high, len(x), len(y)])
+    return pd.DataFrame(rows, columns=IMPROVEMENT_COLUMNS)
 
 
 def ablation_table(
@@ -294,6 +365,44 @@ def paper_display(table: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
             if m.key in PAPER_VALUES["dqn"]:
                 out.append(paper_cell(row, m))
         rows.append(out)
+    return header, rows
+
+
+def _bounds(low, high, digits: int) -> str:
+    return f"[{_fmt(low, digits) or 'n/a'}, {_fmt(high, digits) or 'n/a'}]"
+
+
+def robust_display(
+    table: pd.DataFrame, poi: pd.DataFrame, method="rule_dqn", baseline="dqn"
+) -> tuple[list[str], list[list[str]]]:
+    """Per method 'IQM [over seeds] [over episodes]' per metric, then one line of the
+    probability that `method` improves on `baseline`, per metric."""
+    header = ["Method", "Seeds", *[m.label for m in METRICS]]
+    rows = []
+    for row in table.to_dict("records"):
+        out = [row["label"], str(row["n_seeds"] or 0)]
+        for m in METRICS:
+            if not row["n_seeds"]:
+                out.append(NO_RUNS)
+                continue
+            k, d = m.key, m.digits
+            out.append(
+                f"{_fmt(row[f'{k}_iqm'], d)} {_bounds(row[f'{k}_iqm_lo'], row[f'{k}_iqm_hi'], d)}"
+                f" {_bounds(row[f'{k}_iqm_ep_lo'], row[f'{k}_iqm_ep_hi'], d)}"
+            )
+        rows.append(out)
+    names = [METHOD_LABELS.get(x, x) for x in (method, baseline)]
+    line = [f"P({names[0]} better than {names[1]})"]
+    by_metric = poi.set_index("metric")
+    first = by_metric.iloc[0] if len(by_metric) else None
+    line.append(f"{first['n']} vs {first['n_baseline']}" if first is not None else "0 vs 0")
+    for m in METRICS:
+        p = by_metric.loc[m.key] if m.key in by_metric.index else None
+        if p is None or np.isnan(p["poi"]):
+            line.append(NO_RUNS)
+        else:
+            line.append(f"{p['poi']:.2f} {_bounds(p['poi_lo'], p['poi_hi'], 2)}")
+    rows.append(line)
     return header, rows
 
 
