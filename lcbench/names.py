@@ -129,4 +129,9 @@ PERF_SHARES = {
 CONFIG_ARTIFACT = "config.yaml"
 CHECKPOINT_SLOTS = ("checkpoints/slot0.pt", "checkpoints/slot1.pt")
 Q_NETWORK_ARTIFACT = "model/q_network.pt"
+# The greedy policy as an MLflow Model (lcbench/stages/policy_model.py): the logged model's name,
+# so `runs:/<train run id>/policy`, and the registry's default name for a chosen run's policy.
+POLICY_MODEL = "policy"
+REGISTERED_MODEL = "lcbench-rule-dqn"
+TEST_RUN_ID_TAG = "lcbench.test_run_id"  # on a model version: the test run its metrics are from
 TEST_LAP_ARTIFACT = "video/test_lap.gif"

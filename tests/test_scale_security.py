@@ -120,10 +120,11 @@ def test_no_code_from_data_and_every_torch_load_is_weights_only():
         offences += found
         torch_loads += loads
     assert not offences, offences
-    # torch.load is called exactly where checkpoints and the Q-network are read back
+    # torch.load is called exactly where checkpoints and the Q-network (the run's artifact, or
+    # its MLflow Model's data) are read back
     assert sorted(torch_loads) == [
         "lcbench/tracking/run.py:Run.load_checkpoint",
-        "lcbench/tracking/run.py:load_q_network",
+        "lcbench/tracking/run.py:read_q_network",
     ]
 
 

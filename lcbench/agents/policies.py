@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from highway_env.vehicle.behavior import IDMVehicle
 from tensordict import TensorDict
@@ -18,25 +19,30 @@ from lcbench.env import KEEP, LEFT, RIGHT, idm
 from lcbench.env.ego import MPH
 
 Policy = Callable[[dict], int]
+BatchPolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (grid, ego) batches -> actions
 HELD_UP_LOOKAHEAD_M = 56.0  # the paper's "car ahead" horizon: rows 0..27 of the grid
 
 
-def greedy_policy(q_network_state: dict) -> Policy:
-    """argmax_a Q(s, a) of a trained network through TorchRL's QValueActor."""
+def greedy_actions(q_network_state: dict) -> BatchPolicy:
+    """argmax_a Q(s, a) of a trained network through TorchRL's QValueActor, for a batch:
+    grid (B, 45, 3) and ego (B, 3) float32 -> actions (B,) int64 (what the MLflow Model serves)."""
     actor = make_actor(network=network_of(q_network_state))
     actor.load_state_dict(q_network_state)
     actor.eval()
 
-    def act(obs: dict) -> int:
-        td = TensorDict(
-            grid=torch.as_tensor(obs["grid"]).unsqueeze(0),
-            ego=torch.as_tensor(obs["ego"]).unsqueeze(0),
-            batch_size=[1],
-        )
+    def act(grid, ego) -> np.ndarray:
+        grid, ego = torch.as_tensor(grid), torch.as_tensor(ego)
+        td = TensorDict(grid=grid, ego=ego, batch_size=[grid.shape[0]])
         with torch.no_grad():
-            return int(actor(td)["action"])
+            return actor(td)["action"].numpy()
 
     return act
+
+
+def greedy_policy(q_network_state: dict) -> Policy:
+    """The greedy policy for one observation: `greedy_actions` on a batch of one."""
+    act = greedy_actions(q_network_state)
+    return lambda obs: int(act(obs["grid"][None], obs["ego"][None])[0])
 
 
 def keep_lane(obs=None) -> int:

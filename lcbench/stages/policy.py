@@ -1,7 +1,12 @@
-"""A method's policy for a test lap: a baseline, or the greedy policy of a train run in MLflow."""
+"""A method's policy for a test lap: a baseline, or the greedy policy of a train run in MLflow.
+
+A train run's policy is loaded the one way every stage uses: its MLflow Model (`runs:/<id>/policy`,
+lcbench.stages.policy_model), so a test lap acts as the served model answers.
+"""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 from mlflow.tracking import MlflowClient
@@ -9,15 +14,36 @@ from mlflow.tracking import MlflowClient
 from lcbench import tracking
 from lcbench.agents.policies import BASELINES, Policy, greedy_policy
 from lcbench.config import Config
-from lcbench.names import LEARNING_METHODS
+from lcbench.names import LEARNING_METHODS, POLICY_MODEL, Q_NETWORK_ARTIFACT
+from lcbench.stages.policy_model import load_policy_model
 
 PolicyFactory = Callable[[object], Policy]  # env -> policy (the baselines read their env)
+log = logging.getLogger(__name__)
 
 
 def load_greedy_policy(run_id: str, tracking_uri: str | None = None) -> Policy:
     """The greedy policy (obs dict -> action) of a finished train run, from MLflow."""
     client = tracking.connect(tracking.resolve_tracking_uri(tracking_uri))
-    return greedy_policy(tracking.load_q_network(client, run_id))
+    return greedy_policy_of(client, run_id)
+
+
+def greedy_policy_of(client: MlflowClient, run_id: str) -> Policy:
+    """The train run's MLflow Model on one observation. A run trained before lcbench logged the
+    model has only its state dict: that is used instead, and said in one line."""
+    model = load_policy_model(client, run_id)
+    if model is None:
+        log.info(
+            "train run %s has no MLflow Model %r (trained before lcbench logged one): using its %s",
+            run_id,
+            POLICY_MODEL,
+            Q_NETWORK_ARTIFACT,
+        )
+        return greedy_policy(tracking.load_q_network(client, run_id))
+
+    def act(obs: dict) -> int:
+        return int(model.predict({"grid": obs["grid"][None], "ego": obs["ego"][None]})[0])
+
+    return act
 
 
 def policy_factory(cfg: Config, client: MlflowClient, train_run_id: str | None) -> PolicyFactory:
@@ -30,5 +56,5 @@ def policy_factory(cfg: Config, client: MlflowClient, train_run_id: str | None) 
             f"no finished train run for method={name} seed={cfg.seed} with this config;"
             " run pipelines.train first or set test.train_run_id"
         )
-    policy = greedy_policy(tracking.load_q_network(client, train_run_id))
+    policy = greedy_policy_of(client, train_run_id)
     return lambda env: policy

@@ -1,9 +1,10 @@
 """The train stage: one MLflow run per (config, seed), resumed exactly after a kill.
 
 A job may train several seeds of one config together (`seeds`): each is still its own run
-with the whole contract (tags, params, hash, per-episode metrics, checkpoints, Q-network),
-found again and skipped when finished, resumed from its own checkpoint after a kill; only the
-seeds whose runs are not finished train, in one batched learner.
+with the whole contract (tags, params, hash, per-episode metrics, checkpoints, Q-network, and
+at the end its greedy policy as an MLflow Model), found again and skipped when finished,
+resumed from its own checkpoint after a kill; only the seeds whose runs are not finished
+train, in one batched learner.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from lcbench.errors import first_line
 from lcbench.names import EPISODE_METRICS, EPISODE_SENTINEL, LEARNING_METHODS, PERF_PREFIX
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse
+from lcbench.stages.policy_model import log_policy_model
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +115,22 @@ def _open(cfg: Config, client: MlflowClient, experiment_id: str, labels: dict):
     return run, checkpoint
 
 
+def _log_policy(run: tracking.Run, q_network: dict, step: int) -> None:
+    """The trained greedy policy as the run's MLflow Model, before the run is FINISHED: a run
+    stopped here resumes at its last checkpoint and logs it then."""
+    try:
+        run.check_lease()
+        log_policy_model(run.client, run.run_id, q_network, step)
+    except tracking.LeaseLost:
+        raise
+    except Exception as exc:
+        raise tracking.TrackingError(
+            f"train run {run.run_id}: could not log its policy as an MLflow Model"
+            f" ({first_line(exc)}); its checkpoints are stored: rerun the same command to"
+            " finish it"
+        ) from exc
+
+
 def train_stages(
     cfgs: list[Config],
     client: MlflowClient,
@@ -171,7 +189,7 @@ def train_stages(
 
     trackers = [run.seconds for run in runs]
     try:
-        _, records, timings = train_dqn(
+        learner, records, timings = train_dqn(
             [cfgs[i] for i in todo], on_checkpoint, resumes, progress=progress, on_done=on_done
         )
     except BaseException as exc:
@@ -191,6 +209,7 @@ def train_stages(
         if timing.get("decisions"):  # throughput of this segment (step = its first episode)
             first = resumes[agent]["episode"] if resumes[agent] else 0
             run.log_summary({f"{PERF_PREFIX}{k}": v for k, v in timing.items()}, step=first)
+        _log_policy(run, learner.q_network(agent), cfgs[i].train.episodes - 1)
         run.finish()
         results[i] = StageResult(run.run_id, "finished", records[agent], timing=timing)
     return results

@@ -245,15 +245,22 @@ def load_q_network(client: MlflowClient, run_id: str) -> dict:
     """The greedy Q-network's weights of a finished train run (`weights_only=True`)."""
     with tempfile.TemporaryDirectory() as tmp:
         local = download_artifact(client, run_id, Q_NETWORK_ARTIFACT, tmp, what="checkpoint")
-        try:
-            return torch.load(local, weights_only=True)
-        except Exception as exc:  # pickle.UnpicklingError for anything but tensors and plain data
-            problem = _load_problem(exc)
-            if problem.startswith("refused"):
-                msg = (
-                    f"run {run_id}: {Q_NETWORK_ARTIFACT} does not load as weights only"
-                    f" ({type(exc).__name__}); refusing to run code from an artifact"
-                )
-            else:
-                msg = f"run {run_id}: {Q_NETWORK_ARTIFACT} is {problem}"
-            raise TrackingError(msg) from None
+        return read_q_network(local, f"run {run_id}: {Q_NETWORK_ARTIFACT}")
+
+
+def read_q_network(path: str | Path, what: str) -> dict:
+    """A Q-network's weights from a local file (`weights_only=True`): the run's artifact or the
+    data of its MLflow Model. TrackingError, one line starting with `what`, if it is damaged or
+    would run code when unpickled."""
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as exc:  # pickle.UnpicklingError for anything but tensors and plain data
+        problem = _load_problem(exc)
+        if problem.startswith("refused"):
+            msg = (
+                f"{what} does not load as weights only ({type(exc).__name__}); refusing to run"
+                " code from an artifact"
+            )
+        else:
+            msg = f"{what} is {problem}"
+        raise TrackingError(msg) from None
