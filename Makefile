@@ -56,6 +56,10 @@ reproduce: setup  ## the paper's table and the reward ablation, every seed, then
 ablation: setup  ## only the reward-function ablation sweep, then the report
 	$(PY) -m pipelines.reproduce experiments=[reward_ablation]
 
+.PHONY: hpo
+hpo: setup  ## Optuna search of DQN's and rule-based DQN's lr, gamma, target copy, batch (resumes)
+	$(PY) -m pipelines.train --multirun experiment=hpo_dqn
+
 smoke: setup  ## the same pipeline at toy scale into a fresh store under outputs/smoke (a few minutes)
 	rm -rf $(SMOKE)
 	MLFLOW_TRACKING_URI=sqlite:///$(CURDIR)/$(SMOKE)/mlflow.db $(PY) -m pipelines.reproduce \

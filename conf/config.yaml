@@ -11,9 +11,9 @@ defaults:
   - method: dqn
   - world: default          # a named set of env/agent options (conf/world/), after env and agent
   - _self_
+  - sweep: grouped          # hydra/sweeper=lcbench; an experiment may choose sweep=optuna
   - experiment: null        # experiment=paper_table|reward_ablation|smoke (sweeps, --multirun)
   - override hydra/launcher: joblib
-  - override hydra/sweeper: lcbench   # the basic sweeper, seeds grouped into jobs (seeds_per_job)
 
 hydra:
   job:

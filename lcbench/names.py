@@ -42,6 +42,9 @@ GIT_DIRTY_TAG = "lcbench.git_dirty"
 VERSION_TAG_PREFIX = "lcbench.version."
 REPORT_STAGE = "report"
 ABLATION_EXPERIMENT_TAG = "lcbench.ablation_experiment"
+# A hyperparameter search's runs (lcbench/hpo.py): the Optuna study and the trial number.
+STUDY_TAG = "lcbench.study"
+TRIAL_TAG = "lcbench.trial"
 
 # ----------------------------------------------------------------------------- metrics
 # Per-episode metrics, logged as "<stage>/<name>" with step = episode index.
