@@ -9,6 +9,7 @@ export MPLBACKEND := Agg
 .PHONY: help setup test test-fast lint format bench smoke reproduce ablation report ui server clean mutate
 SMOKE := outputs/smoke
 PORT ?= 5000
+MODEL ?= models:/lcbench-rule-dqn/latest
 MUTATE_JOBS ?= 2
 MUTANTS ?=
 
@@ -74,6 +75,14 @@ ui: setup  ## MLflow dashboard for the project's store on http://127.0.0.1:$(POR
 server: setup  ## a tracking server (SQLite + local artifacts) on 127.0.0.1:$(PORT) for MLFLOW_TRACKING_URI
 	$(BIN)/mlflow server --backend-store-uri sqlite:///$(CURDIR)/mlflow-server.db \
 	  --artifacts-destination $(CURDIR)/mlartifacts --host 127.0.0.1 --port $(PORT)
+
+.PHONY: register serve-policy
+register: setup  ## register train run RUN's policy in the model registry (NAME=lcbench-rule-dqn)
+	$(PY) -m pipelines.register run_id=$(RUN) $(if $(NAME),model_name=$(NAME))
+
+serve-policy: setup  ## serve a policy (MODEL=runs:/<id>/policy, default the newest registered) on 127.0.0.1:$(PORT)
+	PATH="$(CURDIR)/$(BIN):$$PATH" MLFLOW_TRACKING_URI="$${MLFLOW_TRACKING_URI:-sqlite:///$(CURDIR)/mlflow.db}" \
+	  $(BIN)/mlflow models serve -m "$(MODEL)" --env-manager local --host 127.0.0.1 --port $(PORT)
 
 clean:  ## remove caches (keeps .venv and mlflow.db)
 	rm -rf .pytest_cache .ruff_cache outputs multirun

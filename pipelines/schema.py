@@ -1,7 +1,7 @@
 """Every structured-config schema of the entry points, registered in Hydra's ConfigStore here.
 
 `lcbench_schema` (a run, `lcbench.config.Config`), `report_schema`, `reproduce_schema`,
-`bench_schema`, and the `reward` group: one option per reward variant of
+`bench_schema`, `register_schema`, and the `reward` group: one option per reward variant of
 `lcbench.env.reward.REWARD_VARIANTS`, so a variant needs no YAML file of its own.
 """
 
@@ -13,6 +13,7 @@ from hydra.core.config_store import ConfigStore
 
 from lcbench.config import Config
 from lcbench.env.reward import REWARD_VARIANTS
+from lcbench.names import REGISTERED_MODEL
 from lcbench.report.build import ReportConfig
 
 
@@ -55,12 +56,22 @@ class BenchConfig:
     train_threads: int = 1  # torch threads of the training section
 
 
+@dataclass
+class RegisterConfig:
+    """`python -m pipelines.register`: a train run's policy into MLflow's model registry."""
+
+    run_id: str | None = None  # the FINISHED train run whose policy is registered (required)
+    model_name: str = REGISTERED_MODEL
+    tracking_uri: str | None = None  # null: $MLFLOW_TRACKING_URI, else the project's mlflow.db
+
+
 def register() -> None:
     store = ConfigStore.instance()
     store.store(name="lcbench_schema", node=Config)
     store.store(name="report_schema", node=ReportConfig)
     store.store(name="reproduce_schema", node=ReproduceConfig)
     store.store(name="bench_schema", node=BenchConfig)
+    store.store(name="register_schema", node=RegisterConfig)
     for variant in REWARD_VARIANTS:
         store.store(group="reward", name=variant, package="env", node={"reward": variant})
 

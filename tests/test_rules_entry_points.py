@@ -21,6 +21,11 @@ CASES = [
     ("pipelines.reproduce", ["launcher=warp"], "launcher"),
     ("pipelines.bench", ["train_decisions=abc"], "train_decisions"),
     ("pipelines.bench", ["foo=1"], "foo"),
+    ("pipelines.register", ["model_name=x"], "run_id"),
+    ("pipelines.register", ["run_id=abc"], "run_id"),
+    ("pipelines.register", [f"run_id={'0' * 32}", "model_name=a/b"], "model_name"),
+    ("pipelines.register", [f"run_id={'0' * 32}"], "no MLflow store"),
+    ("pipelines.register", ["--cfg"], "--cfg"),
 ]
 
 

@@ -169,7 +169,7 @@ def _recipe(makefile: str, target: str) -> str:
 
 def test_servers_bind_localhost():
     makefile = (REPO / "Makefile").read_text()
-    for target in ("ui", "server"):
+    for target in ("ui", "server", "serve-policy"):
         recipe = _recipe(makefile, target)
         assert "mlflow" in recipe and "--host 127.0.0.1" in recipe, target
     assert "0.0.0.0" not in makefile
