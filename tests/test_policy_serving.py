@@ -18,10 +18,14 @@ from pathlib import Path
 import pytest
 from conftest import free_port
 from mlflow.tracking import MlflowClient
-from test_policy_model import observations, one_by_one
+from test_policy_model import _finished_train_run, observations, one_by_one
 
+from lcbench import tracking
+from lcbench.agents.policies import greedy_policy
 from lcbench.names import POLICY_MODEL, REGISTERED_MODEL
 from lcbench.stages import load_greedy_policy
+from lcbench.stages.policy_model import find_policy_model
+from lcbench.stages.register import register_policy
 
 pytestmark = pytest.mark.slow
 VENV_BIN = Path(sys.executable).parent
@@ -122,3 +126,21 @@ def test_a_served_policy_answers_as_the_in_process_one(run_pipeline, spawn, tmp_
     # the signature is enforced: a grid of the wrong shape is refused, not guessed at
     status, answer = _post(f"{url}/invocations", {"inputs": {"grid": [[1.0]], "ego": [[0.0] * 3]}})
     assert status == 400 and "shape" in answer["message"]
+
+
+def test_the_policy_is_logged_loaded_and_registered_through_a_tracking_server(mlflow_server):
+    """The same on `mlflow server` (artifacts proxied): an older run's model logged by the
+    registration, then loaded by the test stage's loader."""
+    uri = mlflow_server.url
+    client = tracking.connect(uri)
+    exp_id = tracking.ensure_experiment(client, "policy-server", uri)
+    run_id = _finished_train_run(client, exp_id, tested=True)
+    done = register_policy(client, run_id)
+    assert done.new and done.logged_model
+    assert done.version.source.startswith("mlflow-artifacts:")
+    assert find_policy_model(client, run_id).model_id == done.model_id
+    batch = observations(8)
+    state = tracking.load_q_network(client, run_id)
+    assert one_by_one(load_greedy_policy(run_id, uri), batch) == one_by_one(
+        greedy_policy(state), batch
+    )
