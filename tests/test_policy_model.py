@@ -21,6 +21,7 @@ from lcbench.config import Config
 from lcbench.env import LaneChangeEnv
 from lcbench.names import POLICY_MODEL, REGISTERED_MODEL, TEST_SUMMARIES
 from lcbench.stages import evaluate_stage, load_greedy_policy, train_stage
+from lcbench.stages import train as train_module
 from lcbench.stages.policy_model import SIGNATURE, find_policy_model, log_policy_model
 from lcbench.stages.register import register_policy
 
@@ -187,6 +188,33 @@ def test_a_policy_model_left_unfinished_is_replaced(trained, fluent_uri):
     fluent_uri(uri)
     pyfunc = mlflow.pyfunc.load_model(f"runs:/{run.run_id}/{POLICY_MODEL}")
     assert pyfunc.metadata.model_id == model.model_id
+
+
+def test_a_run_stopped_while_logging_its_policy_resumes_and_logs_it(tmp_path, monkeypatch):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = tracking.connect(uri)
+    exp_id = tracking.ensure_experiment(client, "stopped", uri)
+    cfg = small()
+    labels = tracking.run_labels(cfg)
+
+    def store_gone(*args, **kwargs):
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(train_module, "log_policy_model", store_gone)
+    with pytest.raises(tracking.TrackingError, match="could not log its policy.*rerun the same"):
+        train_stage(cfg, client, exp_id, labels, progress=False)
+    (run,) = client.search_runs([exp_id])
+    assert run.info.status == "RUNNING" and find_policy_model(client, run.info.run_id) is None
+    monkeypatch.undo()
+    resumed = train_stage(cfg, client, exp_id, labels, progress=False)
+    assert (resumed.status, resumed.run_id) == ("finished", run.info.run_id)
+    history = client.get_metric_history(run.info.run_id, "train/decisions")
+    assert sorted(m.step for m in history) == [0, 1]  # no episode trained or logged twice
+    state = tracking.load_q_network(client, run.info.run_id)
+    batch = observations(8)
+    policy = load_greedy_policy(run.info.run_id, uri)
+    assert one_by_one(policy, batch) == one_by_one(greedy_policy(state), batch)
+    assert find_policy_model(client, run.info.run_id) is not None
 
 
 def test_a_registered_version_carries_the_test_metrics(trained, fluent_uri):

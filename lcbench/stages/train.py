@@ -124,6 +124,7 @@ def _log_policy(run: tracking.Run, q_network: dict, step: int) -> None:
     except tracking.LeaseLost:
         raise
     except Exception as exc:
+        run.release()  # left RUNNING with its checkpoints, for the rerun to resume
         raise tracking.TrackingError(
             f"train run {run.run_id}: could not log its policy as an MLflow Model"
             f" ({first_line(exc)}); its checkpoints are stored: rerun the same command to"
