@@ -6,7 +6,7 @@ PY := $(BIN)/python
 export SDL_VIDEODRIVER := dummy
 export MPLBACKEND := Agg
 
-.PHONY: help setup test test-fast lint format bench smoke reproduce ablation report ui server clean mutate
+.PHONY: help setup test test-fast lint format bench smoke reproduce ablation report results ui server clean mutate
 SMOKE := outputs/smoke
 PORT ?= 5000
 MODEL ?= models:/lcbench-rule-dqn/latest
@@ -65,6 +65,9 @@ smoke: setup  ## the same pipeline at toy scale into a fresh store under outputs
 	rm -rf $(SMOKE)
 	MLFLOW_TRACKING_URI=sqlite:///$(CURDIR)/$(SMOKE)/mlflow.db $(PY) -m pipelines.reproduce \
 	  experiments=[smoke] 'report_overrides=["experiment_name=smoke","out_dir=$(SMOKE)/report"]'
+
+results: setup  ## export the store's finished runs to results/runs (commit them: make reproduce imports them)
+	$(PY) -m pipelines.archive action=export
 
 report: setup  ## regenerate reports/ from what MLflow holds
 	$(PY) -m pipelines.report

@@ -138,3 +138,7 @@ POLICY_MODEL = "policy"
 REGISTERED_MODEL = "lcbench-rule-dqn"
 TEST_RUN_ID_TAG = "lcbench.test_run_id"  # on a model version: the test run its metrics are from
 TEST_LAP_ARTIFACT = "video/test_lap.gif"
+# A results archive (lcbench/tracking/archive.py): the artifact folders it keeps (small ones),
+# and the tag of an imported run, naming the run it was exported from.
+ARCHIVE_ARTIFACTS = ("video",)
+IMPORTED_TAG = "lcbench.imported_from"

@@ -99,6 +99,12 @@ def _hydra_main(raw) -> None:
     timings: dict[str, dict] = {}
     failed = []
     total_start = time.perf_counter()
+    if cfg.import_archive:
+        command = [sys.executable, "-m", "pipelines.archive", "action=import"]
+        code, seconds = run_stage("import results", command + list(cfg.archive_overrides))
+        timings["import"] = {"exit": code, "wall_s": round(seconds, 1)}
+        if code != 0:
+            failed.append("import")
     for experiment in cfg.experiments:
         code, seconds = run_stage(f"sweep {experiment}", sweep_command(cfg, experiment))
         timings[experiment] = {"exit": code, "wall_s": round(seconds, 1)}

@@ -15,6 +15,7 @@ from lcbench.config import Config
 from lcbench.env.reward import REWARD_VARIANTS
 from lcbench.names import REGISTERED_MODEL
 from lcbench.report.build import ReportConfig
+from lcbench.tracking.archive import ArchiveConfig
 
 
 @dataclass
@@ -36,6 +37,9 @@ class ReproduceConfig:
     seeds_per_job: int | None = None  # seeds trained together per job; None: all (cores busy)
     launcher: str = "joblib"  # any conf/hydra/launcher option, e.g. submitit_slurm
     train_overrides: list[str] = field(default_factory=list)  # added to every sweep point
+    # first, the committed results (results/runs) the store lacks: a clone resumes from them
+    import_archive: bool = True
+    archive_overrides: list[str] = field(default_factory=list)  # e.g. [dir=/tmp/runs]
     report: bool = True
     report_overrides: list[str] = field(default_factory=list)  # e.g. [out_dir=/tmp/report]
     timing_file: str | None = None  # null: <report out_dir>/reproduce_timing.json
@@ -71,6 +75,7 @@ def register() -> None:
     store.store(name="report_schema", node=ReportConfig)
     store.store(name="reproduce_schema", node=ReproduceConfig)
     store.store(name="bench_schema", node=BenchConfig)
+    store.store(name="archive_schema", node=ArchiveConfig)
     store.store(name="register_schema", node=RegisterConfig)
     for variant in REWARD_VARIANTS:
         store.store(group="reward", name=variant, package="env", node={"reward": variant})

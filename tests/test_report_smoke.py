@@ -104,3 +104,56 @@ def test_report_from_smoke_pipeline(tmp_path):
     assert (out / "figures" / "test_lap.gif").read_bytes() == logged.read_bytes()
     for rel in ("figures/test_lap.gif", "figures/training_curves.png", "paper_table.tex"):
         assert (out / rel).stat().st_size > 0
+    _archive_round_trip(tmp_path, uri, out)
+
+
+def _archive_round_trip(tmp_path, uri, out):
+    """Exported to files and imported into a fresh store, the runs give the same report, and a
+    sweep point run again against that store is found finished and skipped."""
+    archive = tmp_path / "runs"
+    _run(["pipelines.archive", "action=export", f"dir={archive}"], uri)
+    files = sorted(archive.glob("*.json.gz"))
+    assert len(files) == 5  # two train runs (keep_lane does not train) and three test runs
+    again = _run(["pipelines.archive", "action=export", f"dir={archive}"], uri)
+    assert "exported 0 new run(s)" in again.stdout  # a file, once written, never changes
+    fresh = f"sqlite:///{tmp_path / 'fresh.db'}"
+    _run(["pipelines.archive", "action=import", f"dir={archive}"], fresh)
+    report = tmp_path / "report_fresh"
+    _run(
+        [
+            "pipelines.report",
+            "experiment_name=smoke",
+            f"out_dir={report}",
+            "bootstrap.n_resamples=500",
+        ],
+        fresh,
+    )
+    for name in ("paper_table.csv", "paper_table_per_seed.csv", "ablation_table.csv"):
+        original, imported = (out / name).read_text(), (report / name).read_text()
+        if name == "paper_table_per_seed.csv":  # run ids differ: compare all but that column
+            original, imported = _without_run_ids(original), _without_run_ids(imported)
+        assert imported == original, name
+    assert (report / "figures" / "test_lap.gif").read_bytes() == (
+        out / "figures" / "test_lap.gif"
+    ).read_bytes()
+    client = MlflowClient(tracking_uri=fresh)
+    exp_id = client.get_experiment_by_name("lcbench").experiment_id
+    before = len(client.search_runs([exp_id]))
+    proc = _run(
+        [
+            "pipelines.train",
+            "experiment=smoke",
+            "method=dqn",
+            "seed=0",
+            "progress=false",
+            f"hydra.run.dir={tmp_path / 'hydra'}",
+        ],
+        fresh,
+    )
+    assert "already finished; skipped" in proc.stderr + proc.stdout
+    assert len(client.search_runs([exp_id])) == before
+
+
+def _without_run_ids(text: str) -> list:
+    rows = list(csv.DictReader(text.splitlines()))
+    return [{k: v for k, v in r.items() if k != "run_id"} for r in rows]
