@@ -81,6 +81,7 @@ class TrackingConfig:
     uri: str | None = None  # None: $MLFLOW_TRACKING_URI, else sqlite:///<project>/mlflow.db
     experiment: str = "lcbench"
     skip_finished: bool = True  # a finished run with the same config hash is not run again
+    parent_run_id: str | None = None  # the run's parent in MLflow: a sweep sets its own run
 
 
 @dataclass
@@ -140,6 +141,8 @@ def validate(cfg: Config) -> Config:
     if len(set(cfg.seeds)) != len(cfg.seeds):
         fail("seeds", cfg.seeds, "a seed appears twice")
     check_name("tracking.experiment", cfg.tracking.experiment)
+    if cfg.tracking.parent_run_id is not None:
+        check_name("tracking.parent_run_id", cfg.tracking.parent_run_id)
     check_name("experiment_name", cfg.experiment_name)
     check_name("world_name", cfg.world_name)
     check_env_config(cfg.env, "env.")

@@ -116,6 +116,16 @@ TEST_SUMMARIES = {
     "test/mean_return": ("return", "mean"),
 }
 
+# A sweep's parent run (lcbench/tracking/sweep.py): its stage (never train or test, so the report
+# and the stages' searches never take it for a point), the hash it is found again by, the entry
+# point that swept, and per session (step) how its points ended and how long it took.
+SWEEP_STAGE = "sweep"
+SWEEP_HASH_TAG = "lcbench.sweep_hash"
+SWEEP_ENTRY_TAG = "lcbench.sweep_entry"
+PARENT_RUN_TAG = "mlflow.parentRunId"  # MLflow's own: the UI nests a run under this one
+SWEEP_POINTS = ("points", "finished", "skipped", "failed")
+SWEEP_WALL = "sweep/wall_s"
+
 # A training run's cost, logged once per training segment as "perf/<name>".
 PERF_PREFIX = "perf/"
 PERF_TOTALS = ("seconds", "cpu_seconds", "decisions", "updates")

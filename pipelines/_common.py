@@ -13,6 +13,7 @@ import logging
 import os
 import re
 import sys
+import time
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -29,10 +30,13 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 import pipelines.schema  # noqa: F401  (registers the structured configs)
+from hydra_plugins.lcbench_sweeper.grouped_sweeper import PLAN_FILE
 from lcbench import tracking
 from lcbench.compat import failed_job_exception
 from lcbench.config import Config, validate
 from lcbench.errors import ConfigError
+from pipelines import _sweep
+from pipelines._sweep import STATUS_FILE
 
 
 def _conf_dir() -> Path:
@@ -45,18 +49,22 @@ CONF_DIR = _conf_dir()
 log = logging.getLogger("lcbench")
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 1
-STATUS_FILE = ".lcbench_status.json"  # in each sweep job's output dir, read by sweep_summary
 
 
 def quiet_dependencies() -> None:
     """Keep the dependencies' chatter out of the console and the logs (idempotent): INFO lines
     of TorchRL, MLflow and alembic, MLflow's artifact progress bars, and Hydra's warning that
     conf/hydra/launcher/*.yaml (complete configs named as the plugins' schemas) are validated
-    against those schemas."""
+    against those schemas. TorchRL's own handler colours its lines (ANSI codes, into whatever
+    file stdout is, e.g. a SLURM job's log): its warnings go through the job's handlers instead."""
     warnings.filterwarnings("ignore", message="(?s).*is validated against ConfigStore schema")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for noisy in ("torchrl", "mlflow", "alembic"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    torchrl = logging.getLogger("torchrl")
+    for handler in list(torchrl.handlers):
+        torchrl.removeHandler(handler)
+    torchrl.propagate = True
     # MLflow logs a store's SQL errors with their traceback before raising them; lcbench says
     # what went wrong in one line (lcbench.tracking.store), so these stay out of the console
     logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
@@ -145,15 +153,20 @@ def fail(exc: BaseException) -> None:
 def run_job(task: Callable[[Config, dict], object], cfg: DictConfig) -> object:
     """Run one job; bad input is one line (and, in a sweep, an exception for Hydra to record)."""
     quiet_dependencies()
+    multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+    _sweep.plain_log_files(logging.WARNING if multirun else None)
     try:
         config = to_config(cfg)
         choices = HydraConfig.get().runtime.choices if HydraConfig.initialized() else {}
-        return task(config, dict(choices))
+        if not multirun:
+            return task(config, dict(choices))
+        result = task(_sweep.in_sweep(config), dict(choices))
+        log.info("point result: %s", json.dumps(result, default=str))  # the job's log only
+        return result
     except (ConfigError, tracking.TrackingError, BadInput, OmegaConfBaseException) as exc:
         message = one_line(exc)
         if isinstance(exc, tracking.TrackingLost) and "rerun" not in message:
             message += "; what is stored is kept: rerun the same command once it answers"
-        multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
         if multirun:
             kind = "tracking" if isinstance(exc, tracking.TrackingError) else "bad input"
             log.error("%s: %s", kind, message)
@@ -161,7 +174,6 @@ def run_job(task: Callable[[Config, dict], object], cfg: DictConfig) -> object:
         fail(BadInput(message))
     except RunFailed as exc:
         log.error("run failed: %s", exc)
-        multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
         if multirun:
             raise
         print(f"{_prog()}: failed: {exc}", file=sys.stderr)
@@ -177,15 +189,20 @@ def open_store(cfg: Config):
 
 class PrepareTracking(Callback):
     """Before a sweep's jobs start, create the store's schema and the experiment once, so
-    parallel jobs do not race to create them; after each job, record how it ended for
+    parallel jobs do not race to create them, open the sweep's parent run and start its
+    progress lines; each job records when it starts and how it ended for those and for
     `sweep_summary` (Hydra stops at the first failed point and never calls on_multirun_end)."""
 
-    sweep_dir: Path | None = None  # set in the process that launches the sweep
+    # set in the process that launches the sweep
+    sweep_dir: Path | None = None
+    parent: _sweep.SweepRun | None = None
+    progress: _sweep.Progress | None = None
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         uri = tracking.resolve_tracking_uri(config.tracking.uri)
         try:
             experiment_id = tracking.prepare_store(uri, config.tracking.experiment)
+            parent = _sweep.open_parent(config, uri, experiment_id)
         except tracking.TrackingError as exc:
             fail(exc)
         log.info(
@@ -194,28 +211,50 @@ class PrepareTracking(Callback):
             config.tracking.experiment,
             experiment_id,
         )
+        log.info("sweep run %s (%s)", parent.run_id, "resumed" if parent.resumed else "new")
         sweep_dir = Path(config.hydra.sweep.dir).resolve()
         for stale in sweep_dir.rglob(STATUS_FILE):  # a sweep repeated into the same directory
             stale.unlink()
+        (sweep_dir / PLAN_FILE).unlink(missing_ok=True)  # lcbench's sweeper writes it anew
         PrepareTracking.sweep_dir = sweep_dir
+        PrepareTracking.parent = parent
+        swept = _sweep.swept_keys(_sweep.sweep_overrides(config))
+        PrepareTracking.progress = _sweep.Progress(sweep_dir, swept).start()
+
+    def on_job_start(self, config: DictConfig, **kwargs) -> None:
+        hydra_cfg = HydraConfig.get()
+        if hydra_cfg.mode != RunMode.MULTIRUN:
+            return
+        self.started = time.time()
+        _sweep.write_record(Path(hydra_cfg.runtime.output_dir), self._record(config))
+
+    def _record(self, config: DictConfig) -> dict:
+        hydra_cfg = HydraConfig.get()
+        output_dir = Path(hydra_cfg.runtime.output_dir)
+        return {
+            "num": hydra_cfg.job.num,
+            "point": hydra_cfg.job.override_dirname or "(no overrides)",
+            "status": "RUNNING",
+            "started": self.started,
+            "log": str(output_dir / f"{hydra_cfg.job.name}.log"),
+            **_sweep.job_labels(config),
+        }
 
     def on_job_end(self, config: DictConfig, job_return: JobReturn, **kwargs) -> None:
         hydra_cfg = HydraConfig.get()
         if hydra_cfg.mode != RunMode.MULTIRUN:
             return
-        output_dir = Path(hydra_cfg.runtime.output_dir)
-        record = {
-            "num": hydra_cfg.job.num,
-            "point": hydra_cfg.job.override_dirname or "(no overrides)",
-            "status": job_return.status.name,
-            "log": str(output_dir / f"{hydra_cfg.job.name}.log"),
-        }
+        self.started = getattr(self, "started", time.time())
+        record = self._record(config)
+        record["status"] = job_return.status.name
+        record["seconds"] = time.time() - self.started
         if job_return.status == JobStatus.FAILED:
             exc = failed_job_exception(job_return)
             known = isinstance(exc, (BadInput, RunFailed))
             record["error"] = one_line(exc) if known else repr(exc)[:400]
-        output_dir.mkdir(parents=True, exist_ok=True)
-        (output_dir / STATUS_FILE).write_text(json.dumps(record) + "\n")
+        elif isinstance(job_return.return_value, dict):
+            record["result"] = job_return.return_value.get("point")
+        _sweep.write_record(Path(hydra_cfg.runtime.output_dir), record)
 
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped by Ctrl-C
@@ -228,10 +267,11 @@ def sweep_summary(prog: str, interrupted: bool = False) -> int:
     sweep_dir = PrepareTracking.sweep_dir
     if sweep_dir is None:
         return 0
-    records = sorted(
-        (json.loads(p.read_text()) for p in sweep_dir.rglob(STATUS_FILE)),
-        key=lambda r: r["num"],
-    )
+    if PrepareTracking.progress is not None:  # the last points' lines before the summary
+        PrepareTracking.progress.stop()
+    records = [r for r in _sweep.read_records(sweep_dir) if r["status"] != "RUNNING"]
+    if PrepareTracking.parent is not None:
+        _sweep.close_parent(PrepareTracking.parent, records, interrupted)
     failed = [r for r in records if r["status"] != "COMPLETED"]
     out = sys.stderr if failed or interrupted else sys.stdout
     if interrupted:
@@ -274,4 +314,4 @@ def summarized_sweep(prog: str) -> Iterator[None]:
         if sweep_summary(prog):
             sys.exit(1)
     finally:
-        PrepareTracking.sweep_dir = None
+        PrepareTracking.sweep_dir = PrepareTracking.parent = PrepareTracking.progress = None

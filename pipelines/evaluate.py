@@ -28,6 +28,7 @@ from pipelines._common import (
     run_job,
     summarized_sweep,
 )
+from pipelines._sweep import point_result
 
 log = logging.getLogger("lcbench")
 
@@ -55,12 +56,15 @@ def evaluate(cfg: Config, choices: dict) -> dict:
             c, client, experiment_id, labels, train_run_id=train_run_id, progress=cfg.progress
         )
         log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
-        tests.append({"seed": c.seed, "run_id": test.run_id, "summary": test.summary})
+        tests.append(
+            {"seed": c.seed, "run_id": test.run_id, "status": test.status, "summary": test.summary}
+        )
         if test.status == "not_started":  # the same test run driven by another process
             busy.append(f"seed {c.seed}: test {test.reason}")
     if busy:
         raise RunFailed("; ".join(busy))
-    return {"tracking_uri": uri, "tests": tests}
+    point = point_result([t["status"] for t in tests], [t["summary"] for t in tests])
+    return {"tracking_uri": uri, "tests": tests, "point": point}
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")

@@ -28,6 +28,7 @@ from pipelines._common import (
     run_job,
     summarized_sweep,
 )
+from pipelines._sweep import point_result
 
 log = logging.getLogger("lcbench")
 
@@ -39,10 +40,11 @@ def train_and_test(cfg: Config, choices: dict) -> dict:
     labels = [run_labels(c, env_name=choices.get("env") or "custom") for c in cfgs]
     trains = train_stages(cfgs, client, experiment_id, labels, progress=cfg.progress)
     result = {"tracking_uri": uri, "runs": []}
-    failed = []
+    failed, statuses, summaries = [], [], []
     for c, label, train in zip(cfgs, labels, trains, strict=True):
         entry = {"seed": c.seed, "train": {"run_id": train.run_id, "status": train.status}}
         result["runs"].append(entry)
+        statuses.append(train.status)
         if train.status == "finished":
             log.info("train run %s (seed %d) finished: %s", train.run_id, c.seed, train.timing)
         elif train.status == "skipped":
@@ -58,11 +60,14 @@ def train_and_test(cfg: Config, choices: dict) -> dict:
                 c, client, experiment_id, label, train_run_id=train.run_id, progress=cfg.progress
             )
             entry["test"] = {"run_id": test.run_id, "status": test.status, "summary": test.summary}
+            statuses.append(test.status)
+            summaries.append(test.summary)
             log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
             if test.status == "not_started":
                 failed.append(f"seed {c.seed}: test {test.reason}")
     if failed:
         raise RunFailed("; ".join(failed) + " (see the log above for why)")
+    result["point"] = point_result(statuses, summaries)
     return result
 
 

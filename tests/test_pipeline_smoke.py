@@ -106,7 +106,8 @@ def test_smoke_sweep_logs_every_contract_metric(tmp_path):
     )
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("lcbench")
-    runs = client.search_runs([exp.experiment_id], max_results=100)
+    points = "tags.`lcbench.stage` != 'sweep'"  # the sweep's own run is not a point's
+    runs = client.search_runs([exp.experiment_id], points, max_results=100)
     assert all(r.info.status == "FINISHED" for r in runs)
     observations = _observations()
     by = {(r.data.tags["lcbench.method"], r.data.tags["lcbench.stage"]): r for r in runs}
@@ -179,4 +180,6 @@ def test_smoke_sweep_logs_every_contract_metric(tmp_path):
         uri=uri,
         cwd=tmp_path,
     )
-    assert len(client.search_runs([exp.experiment_id], max_results=100)) == len(runs) + 1
+    assert len(client.search_runs([exp.experiment_id], points, max_results=100)) == len(runs) + 1
+    (sweep,) = client.search_runs([exp.experiment_id], "tags.`lcbench.stage` = 'sweep'")
+    assert sweep.data.metrics["sweep/skipped"] == len(METHODS)  # the same parent, again

@@ -3,6 +3,7 @@ report's leftovers, Hydra's errors as one line, and Ctrl-C in a sweep."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -94,6 +95,14 @@ def test_a_bad_report_key_is_one_line(monkeypatch, capsys):
     assert lines[0].startswith("lcbench-report: error: ") and "foo" in lines[0]
 
 
+def _ended(sweep) -> bool:
+    """Whether a point of the sweep has ended (its record says RUNNING until then)."""
+    return any(
+        json.loads(p.read_text())["status"] != "RUNNING"
+        for p in sweep.rglob(".lcbench_status.json")
+    )
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_ctrl_c_in_a_sweep_says_it_was_interrupted_and_exits_130(tmp_path, spawn):
@@ -119,7 +128,7 @@ def test_ctrl_c_in_a_sweep_says_it_was_interrupted_and_exits_130(tmp_path, spawn
         env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
     )
     deadline = time.monotonic() + 400
-    while not list(sweep.rglob(".lcbench_status.json")) and proc.poll() is None:
+    while not _ended(sweep) and proc.poll() is None:  # until the first point has ended
         assert time.monotonic() < deadline
         time.sleep(0.05)
     assert proc.poll() is None, "the sweep ended before the second point"

@@ -47,7 +47,9 @@ def test_the_sweep_callback_creates_schema_and_experiment_before_any_job(tmp_pat
     try:
         PrepareTracking().on_multirun_start(config=cfg)
     finally:
-        PrepareTracking.sweep_dir = None
+        if PrepareTracking.progress is not None:  # the sweep's progress lines stop polling
+            PrepareTracking.progress.stop()
+        PrepareTracking.sweep_dir = PrepareTracking.parent = PrepareTracking.progress = None
     with sqlite3.connect(db) as con:
         tables = {row[0] for row in con.execute("select name from sqlite_master")}
         names = [row[0] for row in con.execute("select name from experiments")]
@@ -130,7 +132,7 @@ def test_four_parallel_runs_into_one_store_lose_nothing_under_a_write_lock(tmp_p
     assert ready < stdout.index("Launching jobs")
     client = MlflowClient(tracking_uri=f"sqlite:///{db}")
     (exp,) = [e for e in client.search_experiments() if e.name == "lcbench"]
-    runs = client.search_runs([exp.experiment_id], max_results=100)
+    runs = client.search_runs([exp.experiment_id], "tags.`lcbench.stage` != 'sweep'")
     assert exp.creation_time <= min(r.info.start_time for r in runs)
 
     # every run, every episode, once

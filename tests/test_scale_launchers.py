@@ -128,9 +128,15 @@ def test_submitit_local_sweep_with_one_invalid_point(run_pipeline, tmp_path):
     assert "must be in (0, 1]" not in open(status[0]["log"]).read()
 
     client = MlflowClient(tracking_uri=uri)
-    (run,) = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
+    exp_id = client.get_experiment_by_name("lcbench").experiment_id
+    (run,) = client.search_runs([exp_id], "tags.`lcbench.stage` != 'sweep'")
     assert run.info.status == "FINISHED" and run.data.params["agent.lr"] == "0.00025"
     assert run.data.tags["lcbench.method"] == "keep_lane"
+    # the sweep's parent run: the point's run is its child; it failed, with one point failed
+    (sweep,) = client.search_runs([exp_id], "tags.`lcbench.stage` = 'sweep'")
+    assert run.data.tags["mlflow.parentRunId"] == sweep.info.run_id
+    assert sweep.info.status == "FAILED" and sweep.data.metrics["sweep/failed"] == 1
+    assert sweep.data.metrics["sweep/finished"] == 1
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "test/avg_speed_mph")]
     assert steps == [0, 1] and "test/safety_rate" in run.data.metrics
 
@@ -155,5 +161,8 @@ def test_evaluate_sweep_summarizes_its_points_too(run_pipeline, tmp_path):
     assert summary[1].startswith("  failed #0 agent.lr=0,")
     assert "bad input: agent.lr=0.0: must be in (0, 1]" in summary[1]
     client = MlflowClient(tracking_uri=uri)
-    (run,) = client.search_runs([client.get_experiment_by_name("lcbench").experiment_id])
+    exp_id = client.get_experiment_by_name("lcbench").experiment_id
+    (run,) = client.search_runs([exp_id], "tags.`lcbench.stage` != 'sweep'")
     assert run.info.status == "FINISHED" and run.data.params["agent.lr"] == "0.00025"
+    (sweep,) = client.search_runs([exp_id], "tags.`lcbench.stage` = 'sweep'")
+    assert sweep.data.tags["lcbench.sweep_entry"] == "evaluate"

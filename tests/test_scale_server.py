@@ -57,8 +57,10 @@ def test_smoke_pipeline_over_http_and_the_report_reads_it_back(
 
     client = MlflowClient(tracking_uri=mlflow_server.url)
     exp = client.get_experiment_by_name("lcbench")
-    runs = client.search_runs([exp.experiment_id])
+    runs = client.search_runs([exp.experiment_id], "tags.`lcbench.stage` != 'sweep'")
     by = {(r.data.tags["lcbench.method"], r.data.tags["lcbench.stage"]): r for r in runs}
+    (sweep,) = client.search_runs([exp.experiment_id], "tags.`lcbench.stage` = 'sweep'")
+    assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {sweep.info.run_id}
     assert sorted(by) == [
         ("dqn", "test"),
         ("dqn", "train"),

@@ -83,7 +83,7 @@ def test_a_grouped_job_makes_the_runs_of_separate_jobs(tmp_path):
 
     def runs(client):
         exp = client.get_experiment_by_name("lcbench")
-        found = client.search_runs([exp.experiment_id])
+        found = client.search_runs([exp.experiment_id], "tags.`lcbench.stage` != 'sweep'")
         return {r.data.tags["lcbench.seed"]: r for r in found}
 
     a, b = runs(apart), runs(together)

@@ -12,7 +12,9 @@ basic sweeper.
 # No `from __future__ import annotations`: Hydra imports plugins without registering the module,
 # and dataclasses then cannot resolve string annotations.
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.config_store import ConfigStore
@@ -30,6 +32,9 @@ class LcbenchSweeperConf:
 ConfigStore.instance().store(
     group="hydra/sweeper", name="lcbench", node=LcbenchSweeperConf, provider="lcbench"
 )
+# The sweep's jobs (their overrides, by job number), written into the sweep dir before any is
+# launched: the sweep's progress lines count and time the points against it (pipelines/_sweep.py).
+PLAN_FILE = ".lcbench_plan.json"
 
 
 def group_seeds(jobs: list[list[str]], seeds_per_job: int) -> list[list[str]]:
@@ -71,6 +76,11 @@ class GroupedSweeper(BasicSweeper):
     ) -> list[list[list[str]]]:
         (jobs,) = BasicSweeper.split_arguments(overrides, None)
         jobs = group_seeds(jobs, self.seeds_per_job)
+        config = getattr(self, "config", None)  # set by setup(), i.e. in a sweep
+        if config is not None:
+            sweep_dir = Path(config.hydra.sweep.dir)
+            sweep_dir.mkdir(parents=True, exist_ok=True)
+            (sweep_dir / PLAN_FILE).write_text(json.dumps({"jobs": jobs}) + "\n")
         if max_batch_size is None:
             return [jobs]
         return list(BasicSweeper.split_overrides_to_chunks(jobs, max_batch_size))

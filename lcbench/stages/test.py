@@ -13,7 +13,7 @@ from lcbench import tracking
 from lcbench.agents.evaluate import run_episodes, summarize
 from lcbench.config import Config
 from lcbench.env.laps import episode_seed
-from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT
+from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT, TEST_SUMMARIES
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse
 from lcbench.stages.policy import PolicyFactory, policy_factory
@@ -38,7 +38,8 @@ def evaluate_stage(
     if existing is not None and existing.info.status == "FINISHED":
         if cfg.tracking.skip_finished:
             note_reuse(existing, "test")
-            return StageResult(existing.info.run_id, "skipped")
+            found = {k: v for k, v in existing.data.metrics.items() if k in TEST_SUMMARIES}
+            return StageResult(existing.info.run_id, "skipped", summary=found)
     elif existing is not None:  # an interrupted test run: test runs are short, start over
         old = tracking.claim_run(client, existing)
         if isinstance(old, str):  # a live process is running this test: never two

@@ -14,6 +14,7 @@ from lcbench.names import (
     GIT_COMMIT_TAG,
     GIT_DIRTY_TAG,
     LEARNING_METHODS,
+    PARENT_RUN_TAG,
     SEMANTICS_TAG,
     TAG_PREFIX,
     TAGS,
@@ -145,6 +146,8 @@ def run_tags(cfg: Config, labels: dict[str, str], stage: str, **extra: str) -> d
             **{f"{TAG_PREFIX}{k}": v for k, v in extra.items()},
         }
     )
+    if cfg.tracking.parent_run_id:  # a sweep's point: the MLflow UI nests it under the sweep
+        tags[PARENT_RUN_TAG] = cfg.tracking.parent_run_id
     return tags
 
 
