@@ -114,9 +114,10 @@ def _sweep(tmp_path, *extra):
     return MlflowClient(tracking_uri=uri), proc
 
 
-def _runs(client):
+def _runs(client, stage: str = "!= 'sweep'"):
+    """The trials' runs (by default), or with `stage="= 'sweep'"` the sweep's parent run."""
     exps = [e.experiment_id for e in client.search_experiments()]
-    return client.search_runs(exps, max_results=1000)
+    return client.search_runs(exps, f"tags.`lcbench.stage` {stage}", max_results=1000)
 
 
 @pytest.mark.slow
@@ -128,6 +129,8 @@ def test_a_smoke_search_scores_its_trials_from_mlflow_and_resumes(tmp_path):
     assert names == ["smoke_hpo_dqn-dqn", "smoke_hpo_dqn-rule_dqn"]
     runs = {r.info.run_id: r for r in _runs(client)}
     assert len(runs) == 2 * 2 * 2  # 2 studies x 2 trials x (train, test) of seed 100
+    (parent,) = _runs(client, "= 'sweep'")  # the search's parent run: every trial's runs under it
+    assert {r.data.tags["mlflow.parentRunId"] for r in runs.values()} == {parent.info.run_id}
     for name, method in zip(names, ("dqn", "rule_dqn"), strict=True):
         study = optuna.load_study(study_name=name, storage=storage)
         trials = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
@@ -162,6 +165,7 @@ def test_a_smoke_search_scores_its_trials_from_mlflow_and_resumes(tmp_path):
     # one more trial per study
     client, _ = _sweep(tmp_path, "hydra.sweeper.n_trials=3")
     assert len(_runs(client)) == len(runs) + 2 * 2
+    assert [r.info.run_id for r in _runs(client, "= 'sweep'")] == [parent.info.run_id]
     for name in names:
         study = optuna.load_study(study_name=name, storage=storage)
         assert len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))) == 3
