@@ -3,6 +3,9 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 PY := $(BIN)/python
+# Exact versions and hashes of everything setup installs (make lock); torch's CPU build first
+LOCK := requirements.lock
+TORCH := torch==2.13.0
 export SDL_VIDEODRIVER := dummy
 export MPLBACKEND := Agg
 
@@ -16,14 +19,27 @@ MUTANTS ?=
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
 
-$(BIN)/lcbench-train: pyproject.toml
+$(BIN)/lcbench-train: pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet "torch==2.13.0"
-	$(PY) -m pip install --quiet -e ".[dev]" --config-settings editable_mode=compat
+	$(PY) -m pip install --quiet "$(TORCH)"
+	$(PY) -m pip install --quiet --require-hashes -r $(LOCK)
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e . --config-settings editable_mode=compat
 	@touch $@
 
-setup: $(BIN)/lcbench-train  ## create .venv from nothing (torch CPU first, then lcbench)
+setup: $(BIN)/lcbench-train  ## create .venv from nothing (torch CPU first, then requirements.lock, then lcbench)
+
+# Where pip finds torch's CPU build (here: pip's find-links); elsewhere a page of wheel links, e.g.
+# make lock TORCH_CPU=https://download.pytorch.org/whl/torch/
+TORCH_CPU ?= $(shell $(PY) -m pip config get global.find-links 2>/dev/null)
+UPGRADE ?=
+
+.PHONY: lock
+lock: setup  ## rewrite requirements.lock from pyproject.toml's ranges, then setup (UPGRADE=1: newest)
+	echo "$(TORCH)" | $(BIN)/uv pip compile pyproject.toml - --all-extras --generate-hashes \
+	  --python $(PY) $(foreach links,$(TORCH_CPU),--find-links $(links)) $(if $(UPGRADE),--upgrade) \
+	  --custom-compile-command "make lock" --quiet --output-file $(LOCK)
+	$(MAKE) setup
 
 test: setup  ## run every test, the slow end-to-end smoke included
 	$(PY) -m pytest -q
