@@ -32,7 +32,7 @@ from lcbench.report.claims import (
 from lcbench.report.clip import fetch_clip
 from lcbench.report.compute import INTRO as COMPUTE_INTRO
 from lcbench.report.compute import compute_display, compute_markdown, compute_table
-from lcbench.report.data import REPO_ROOT, RunData, load_runs
+from lcbench.report.data import REPO_ROOT, RunData, load_runs, package_versions
 from lcbench.report.html import Section, render_page
 from lcbench.report.tables import (
     ABLATION_METRICS,
@@ -53,6 +53,7 @@ from lcbench.report.tables import (
     to_markdown,
 )
 from lcbench.tracking import retry
+from lcbench.tracking.store import describe_store
 
 log = logging.getLogger(__name__)
 
@@ -400,7 +401,7 @@ def _html(
     n_train = int((data.runs["stage"] == "train").sum()) if len(data.runs) else 0
     n_test = int((data.runs["stage"] == "test").sum()) if len(data.runs) else 0
     meta = [
-        f"Generated {now} from MLflow at {data.tracking_uri} "
+        f"Generated {now} from MLflow at {describe_store(data.tracking_uri)} "
         f"({n_train} training and {n_test} test runs FINISHED).",
         "Every number below is read back from MLflow; nothing is typed in except the paper's "
         "values, which are marked as such.",
@@ -496,6 +497,13 @@ def _html(
     header, rows = per_seed_display(pstats)
     s.table(header, rows, text_cols=(0, 1))
     s.raw("</details>")
+    sections.append(s)
+    s = Section("Package versions")
+    s.text(
+        "What the runs above recorded of their packages when they ran (tags "
+        "lcbench.version.<package>); a package with two versions was not the same in every run."
+    )
+    s.table(["Package", "Version", "Runs"], package_versions(data.runs), text_cols=(0, 1))
     sections.append(s)
     s = Section("Files")
     where = " and logged to the MLflow report run" if cfg.log_to_mlflow else ""

@@ -8,6 +8,7 @@ still in progress or a crash, and its partial numbers must not enter the table.
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from lcbench.names import (
     SAFETY_RATE,
     SEMANTICS_TAG,
     TAGS,
+    VERSION_TAG_PREFIX,
 )
 
 log = logging.getLogger(__name__)
@@ -91,23 +93,6 @@ class RunData:
 
     def episodes_of(self, run_ids) -> pd.DataFrame:
         return self.episodes[self.episodes["run_id"].isin(list(run_ids))]
-
-
-def _search_all(client: MlflowClient, experiment_ids: list[str], filter_string: str) -> list:
-    runs, token = [], None
-    while True:
-        page = tracking.retry(
-            client.search_runs,
-            experiment_ids,
-            filter_string=filter_string,
-            run_view_type=ViewType.ACTIVE_ONLY,
-            max_results=1000,
-            page_token=token,
-        )
-        runs.extend(page)
-        token = page.token
-        if not token:
-            return runs
 
 
 def _experiment_ids(client: MlflowClient, names: list[str] | None) -> list[str]:
@@ -213,7 +198,7 @@ def load_runs(
     if exp_ids:
         for stage in stages:
             flt = f"tags.`{TAGS['stage']}` = '{stage}' and attributes.status = 'FINISHED'"
-            for run in _search_all(client, exp_ids, flt):
+            for run in tracking.search_all(client, exp_ids, flt):
                 tags = run.data.tags
                 row = {
                     "run_id": run.info.run_id,
@@ -227,13 +212,18 @@ def load_runs(
                 row["experiment"] = row["experiment"] or "adhoc"
                 row["world"] = row["world"] or "default"
                 row["semantics"] = tags.get(SEMANTICS_TAG)
+                row["versions"] = {
+                    k.removeprefix(VERSION_TAG_PREFIX): v
+                    for k, v in tags.items()
+                    if k.startswith(VERSION_TAG_PREFIX)
+                }
                 for name in PARAM_COLUMNS:
                     row[name] = run.data.params.get(name)
                 for key in SUMMARY_METRICS:
                     row[key] = run.data.metrics.get(key)
                 row.update(_train_cost(client, run) if stage == "train" else _test_cost(run))
                 rows.append(row)
-    cols = ["run_id", "experiment_id", "start_time", "run_name", *TAGS, "semantics"]
+    cols = ["run_id", "experiment_id", "start_time", "run_name", *TAGS, "semantics", "versions"]
     cols += [*PARAM_COLUMNS, *SUMMARY_METRICS, *PERF_COLUMNS]
     runs = pd.DataFrame(rows, columns=cols)
     if not runs.empty and not any_semantics:
@@ -269,3 +259,19 @@ def load_runs(
     )
     log.info("read %d runs and %d episode rows from %s", len(runs), len(episodes), uri)
     return RunData(runs=runs, episodes=episodes, tracking_uri=uri, notes=notes)
+
+
+def package_versions(runs: pd.DataFrame) -> list[list[str]]:
+    """[package, version, number of runs] for each version of a package the runs recorded
+    when they ran (tags `lcbench.version.<package>`), in `tracking.PACKAGES` order."""
+    if "versions" not in runs:
+        return []
+    counts = Counter(
+        (package, version)
+        for versions in runs["versions"]
+        if isinstance(versions, dict)
+        for package, version in versions.items()
+    )
+    order = {package: i for i, package in enumerate(tracking.PACKAGES)}
+    ranked = sorted(counts.items(), key=lambda c: (order.get(c[0][0], len(order)), c[0][0], -c[1]))
+    return [[package, version, str(n)] for (package, version), n in ranked]

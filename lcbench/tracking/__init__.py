@@ -39,6 +39,7 @@ from lcbench.tracking.store import (
     prepare_store,
     resolve_tracking_uri,
     retry,
+    search_all,
     unreachable_reason,
 )
 
@@ -69,6 +70,7 @@ __all__ = [
     "resolve_tracking_uri",
     "resume_run",
     "retry",
+    "search_all",
     "run_labels",
     "run_name",
     "run_tags",

@@ -20,11 +20,11 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mlflow.entities import Metric, Param, ViewType
+from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from lcbench.names import ARCHIVE_ARTIFACTS, IMPORTED_TAG, TAGS
-from lcbench.tracking.store import ensure_experiment, retry
+from lcbench.tracking.store import ensure_experiment, retry, search_all
 
 log = logging.getLogger(__name__)
 
@@ -51,20 +51,7 @@ def _file_name(tags: dict[str, str]) -> str:
 
 def _finished_runs(client: MlflowClient, experiment_id: str, stage: str) -> list:
     query = f"tags.`{TAGS['stage']}` = '{stage}' and attributes.status = 'FINISHED'"
-    runs, token = [], None
-    while True:
-        page = retry(
-            client.search_runs,
-            [experiment_id],
-            filter_string=query,
-            run_view_type=ViewType.ACTIVE_ONLY,
-            max_results=1000,
-            page_token=token,
-        )
-        runs.extend(page)
-        token = page.token
-        if not token:
-            return runs
+    return search_all(client, [experiment_id], query)
 
 
 def _artifacts(client: MlflowClient, run_id: str) -> dict[str, str]:

@@ -27,6 +27,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
+from mlflow.entities import ViewType
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
@@ -126,6 +127,21 @@ def resolve_tracking_uri(configured: str | None = None) -> str:
     if configured:
         return configured
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{PROJECT_DIR / 'mlflow.db'}"
+
+
+def describe_store(uri: str) -> str:
+    """The store as a page that others read names it, without this machine's paths or a
+    server's credentials: `sqlite:///mlflow.db (project store)`, another SQLite file by its
+    path in the project (or only its name, outside it), a server's URL without user:password."""
+    if uri.startswith("sqlite:///"):
+        path = Path(uri.removeprefix("sqlite:///").split("?", 1)[0]).resolve()
+        project = PROJECT_DIR.resolve()
+        if path == project / "mlflow.db":
+            return "sqlite:///mlflow.db (project store)"
+        if path.is_relative_to(project):
+            return f"sqlite:///{path.relative_to(project).as_posix()} (in the project)"
+        return f"an SQLite file {path.name} outside the project"
+    return re.sub(r"^(\w+://)[^/@]*@", r"\1", uri)
 
 
 def retry(fn: Callable[..., T], *args: Any, attempts: int = 8, **kwargs: Any) -> T:
@@ -382,3 +398,21 @@ def ensure_experiment(client: MlflowClient, name: str, uri: str) -> str:
 def prepare_store(uri: str, experiment: str) -> str:
     """Create the store's schema and the experiment once, before parallel jobs start."""
     return ensure_experiment(connect(uri), experiment, uri)
+
+
+def search_all(client: MlflowClient, experiment_ids: list[str], filter_string: str) -> list:
+    """Every active run the search finds, page by page (MLflow returns at most 1000 a call)."""
+    runs, token = [], None
+    while True:
+        page = retry(
+            client.search_runs,
+            experiment_ids,
+            filter_string=filter_string,
+            run_view_type=ViewType.ACTIVE_ONLY,
+            max_results=1000,
+            page_token=token,
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
