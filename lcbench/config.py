@@ -20,6 +20,7 @@ from lcbench.errors import ConfigError
 from lcbench.names import METHODS, NETWORKS
 
 EPSILON_SCHEDULES = ("report", "staged")
+DEVICES = ("cpu", "cuda")
 MAX_SEED = 2**32 - 1
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
 """Experiment names become MLflow experiments and artifact folders: no separators, no '..'."""
@@ -95,6 +96,7 @@ class Config:
     seed: int = number(0, 0, MAX_SEED)
     seeds: list[int] = field(default_factory=list)  # train these seeds together (each a run)
     threads: int = number(1, 1, 256, doc="torch threads of one job")
+    device: str = choice("cpu", DEVICES)  # where the learner's tensors live
     progress: bool = True
     experiment_name: str = "adhoc"
     world_name: str = "default"  # which named world (conf/world/) the run belongs to: a label
@@ -105,11 +107,21 @@ def check_name(key: str, value: str) -> None:
         fail(key, value, "expected a name of letters, digits, '_', '-', '.' (at most 100)")
 
 
+def check_device(device: str) -> None:
+    """cuda only where torch sees a GPU (torch is imported only to ask)."""
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            fail("device", device, "torch sees no CUDA device here (torch.cuda.is_available())")
+
+
 def validate(cfg: Config) -> Config:
     """Refuse, in one line naming the key, any value a run cannot be made with."""
     for part in ("agent", "method", "train", "test", "tracking"):
         check_fields(getattr(cfg, part), f"{part}.")
-    check_fields(cfg, recurse=False)  # seed, threads; env below, with its cross-key rules
+    check_fields(cfg, recurse=False)  # seed, threads, device; env below, with its cross-key rules
+    check_device(cfg.device)
     agent = cfg.agent
     if agent.two_memories and agent.batch_size % 2:
         fail("agent.batch_size", agent.batch_size, "must be even with two memories (8 + 8)")

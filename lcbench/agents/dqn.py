@@ -11,6 +11,10 @@ its network starts from its own seed, it draws exploration and replay samples fr
 generators, and every operation that mixes agents is elementwise or a batched matrix product
 that treats each agent's slice alone. K = 1 is the single-seed run.
 
+`device` (cpu or cuda) is where the learner's tensors live: parameters, Adam's moments, the
+memories, and the observations it acts on and learns from. The random streams stay CPU
+generators on every device, so an agent draws the same exploration and replay indices anywhere.
+
 TorchRL's parts used: its TD(0) return and distance loss (the arithmetic of `DQNLoss`), and
 `QValueActor` for the greedy policy of a trained network. Its collector and replay buffers are
 not: the collector's per-frame TensorDict plumbing cost ~1.5 ms per decision (as much as the
@@ -54,8 +58,8 @@ def stream_seed(seed: int, stream: str) -> int:
 
 def _init_net(seed: int, network: str) -> LaneChangeQNet:
     """The network of the agent with this seed, initialised from the seed (as torch does, or
-    as Keras does for the Keras network)."""
-    with torch.random.fork_rng(devices=[]):
+    as Keras does for the Keras network), on CPU whatever the learner's device."""
+    with torch.random.fork_rng(devices=[]), torch.device("cpu"):
         torch.manual_seed(seed)
         return LaneChangeQNet(network)
 
@@ -63,13 +67,16 @@ def _init_net(seed: int, network: str) -> LaneChangeQNet:
 class DQNLearner:
     """K DQN agents: networks, target networks, Adam, memories, random streams, counters."""
 
-    def __init__(self, cfg: AgentConfig, seeds: list[int]) -> None:
-        self.cfg, self.seeds = cfg, list(seeds)
+    def __init__(self, cfg: AgentConfig, seeds: list[int], device: str = "cpu") -> None:
+        self.cfg, self.seeds, self.device = cfg, list(seeds), torch.device(device)
         k = len(self.seeds)
-        self.online = StackedQNet.from_nets([_init_net(s, cfg.network) for s in self.seeds])
+        nets = [_init_net(s, cfg.network) for s in self.seeds]  # initialised on CPU, as ever
+        self.online = StackedQNet.from_nets(nets, device=self.device)
         self.target = StackedQNet(self.online.flat.clone(), False, cfg.network)
         self.adam = StackedAdam(self.online.flat, cfg.lr)
-        self.memory = StackedMemory(k, cfg.memory_size, cfg.batch_size, cfg.two_memories)
+        self.memory = StackedMemory(
+            k, cfg.memory_size, cfg.batch_size, cfg.two_memories, device=self.device
+        )
         self.explore_rng = [torch.Generator().manual_seed(stream_seed(s, "explore")) for s in seeds]
         self.replay_rng = [torch.Generator().manual_seed(stream_seed(s, "replay")) for s in seeds]
         self.exploration = [Epsilon(cfg.epsilon) for _ in seeds]
@@ -86,7 +93,8 @@ class DQNLearner:
     @torch.no_grad()
     def act(self, grid: torch.Tensor, ego: torch.Tensor, eps: list[float | None]):
         """epsilon-greedy actions (one per agent; None where eps is None) from one forward
-        pass over every agent's network, each on its own observation grid[k], ego[k]."""
+        pass over every agent's network, each on its own observation grid[k], ego[k] (on the
+        learner's device)."""
         greedy = self.online(grid.unsqueeze(1), ego.unsqueeze(1)).argmax(-1).flatten().tolist()
         actions: list[int | None] = []
         for agent, epsilon in enumerate(eps):
@@ -100,7 +108,8 @@ class DQNLearner:
         return actions
 
     def store(self, transitions: Transitions, agents: list[int]) -> None:
-        self.memory.add(transitions, torch.tensor(agents, dtype=torch.int64))
+        """Store each agent's row of `transitions` (on the learner's device)."""
+        self.memory.add(transitions, torch.tensor(agents, dtype=torch.int64, device=self.device))
         for agent in agents:
             self.decisions[agent] += 1
 
@@ -109,14 +118,27 @@ class DQNLearner:
         `batch_size` transitions, take `updates_per_decision` gradient steps on consecutive
         slices of them, then advance epsilon (by each agent's current episode) and the target
         copy once; the mean loss."""
-        episodes = episodes if episodes is not None else [0] * len(self)
+        return self.learn(self.draw(agents), episodes)
+
+    def draw(self, agents: list[int]) -> tuple[torch.Tensor, Transitions | None]:
+        """Which of `agents` update this round (their memories hold a batch) and their batch
+        (None if none does); the first half of `update`, timed apart as memory work."""
         ready = self.memory.ready()
-        mask = torch.zeros(len(self), dtype=torch.bool)
+        mask = torch.zeros(len(self), dtype=torch.bool, device=self.device)
         mask[agents] = True
         ready &= mask
         if not ready.any():
+            return ready, None
+        return ready, self.memory.sample(ready, self.replay_rng)
+
+    def learn(
+        self, drawn: tuple[torch.Tensor, Transitions | None], episodes: list[int] | None = None
+    ) -> dict[int, float]:
+        """The second half of `update`: the round's gradient steps on a `draw`."""
+        ready, batch = drawn
+        if batch is None:
             return {}
-        batch = self.memory.sample(ready, self.replay_rng)
+        episodes = episodes if episodes is not None else [0] * len(self)
         steps = self.cfg.updates_per_decision
         size = self.cfg.batch_size // steps
         targets = self._targets(batch)  # the target network is fixed for the whole round
@@ -127,7 +149,7 @@ class DQNLearner:
             for i in range(steps)
         )
         stepped = ready.nonzero().flatten().tolist()
-        due = torch.zeros(len(self), dtype=torch.bool)
+        due = torch.zeros(len(self), dtype=torch.bool, device=self.device)
         for agent in stepped:
             self.updates[agent] += steps
             self.exploration[agent].after_round(episodes[agent])
@@ -167,9 +189,10 @@ class DQNLearner:
         return make_actor(self.online.to_net(agent)).state_dict()
 
     def state_dict(self, agent: int) -> dict:
+        """Agent's state as CPU tensors (copies), whatever the device: checkpoints load anywhere."""
         return {
-            "online": self.online.flat[agent].clone(),
-            "target": self.target.flat[agent].clone(),
+            "online": _cpu(self.online.flat[agent]),
+            "target": _cpu(self.target.flat[agent]),
             "adam": self.adam.state_dict(agent),
             "memory": self.memory.state_dict(agent),
             "rng": {
@@ -196,7 +219,15 @@ class DQNLearner:
         self.exploration[agent].load_state_dict(state["epsilon"])
 
 
-PARTS = ("simulation", "plumbing", "update", "checkpoint")
+def _cpu(tensor: torch.Tensor) -> torch.Tensor:
+    """A CPU copy (on CPU: a clone, as `.cpu()` alone would alias)."""
+    return tensor.detach().to("cpu", copy=True)
+
+
+# Where a job's time goes, timed apart in `train_dqn`: acting (observations to tensors, the
+# forward pass, epsilon) and memory (storing, drawing batches) are logged together as
+# `plumbing` (perf/share_plumbing), and apart as perf/share_acting and perf/share_memory.
+PARTS = ("simulation", "acting", "memory", "update", "checkpoint")
 
 
 def timing_summary(watch: Stopwatch, decisions: int, updates: int, agents: int) -> dict:
@@ -205,6 +236,7 @@ def timing_summary(watch: Stopwatch, decisions: int, updates: int, agents: int) 
     total, cpu = watch.wall["total"], watch.cpu["total"]
     parts = {p: watch.wall[p] for p in PARTS}
     other = total - sum(parts.values())
+    parts["plumbing"] = parts["acting"] + parts["memory"]
     seconds, cpu_seconds = total / agents, cpu / agents
     return {
         "agents": agents,
@@ -216,8 +248,9 @@ def timing_summary(watch: Stopwatch, decisions: int, updates: int, agents: int) 
         "decisions_per_cpu_s": decisions / cpu_seconds if cpu_seconds else 0.0,
         "update_ms": 1e3 * watch.wall["update"] / agents / updates if updates else 0.0,
         "update_cpu_ms": 1e3 * watch.cpu["update"] / agents / updates if updates else 0.0,
-        **{f"share_{p}": parts[p] / total for p in PARTS if total},
+        **{f"share_{p}": parts[p] / total for p in (*PARTS, "plumbing") if total},
         "share_other": other / total if total else 0.0,
+        **{f"cpu_share_{p}": watch.cpu[p] / cpu for p in PARTS if cpu},
     }
 
 
@@ -233,9 +266,11 @@ def train_dqn(
     resumes: list[dict | None] | None = None,
     progress: bool = True,
     on_done: DoneFn | None = None,
+    watch: Stopwatch | None = None,
 ) -> tuple[DQNLearner, list[list[dict]], list[dict]]:
     """Train one agent per config (the configs differ in their seed only) for
     `train.episodes` each; returns (learner, episode records and timing per agent).
+    `watch` (the bench's) receives the job's time by part (`PARTS`).
 
     `resumes[k]` is agent k's checkpoint from an earlier call: it continues at the episode
     after it, from the same networks, memories, counters and random streams, so it produces
@@ -243,7 +278,8 @@ def train_dqn(
     """
     base, k_agents = cfgs[0], len(cfgs)
     resumes = resumes or [None] * k_agents
-    learner = DQNLearner(base.agent, [c.seed for c in cfgs])
+    learner = DQNLearner(base.agent, [c.seed for c in cfgs], base.device)
+    device = learner.device
     records: list[list[dict]] = [[] for _ in cfgs]
     episode = [0] * k_agents
     for agent, state in enumerate(resumes):
@@ -252,7 +288,7 @@ def train_dqn(
             records[agent] = list(state["records"])
             episode[agent] = state["episode"]
     episodes = base.train.episodes
-    watch = Stopwatch()
+    watch = watch if watch is not None else Stopwatch()
     before = [(learner.decisions[a], learner.updates[a]) for a in range(k_agents)]
     with watch("total"):
         active = [e < episodes for e in episode]
@@ -270,20 +306,21 @@ def train_dqn(
         pending: list[list[dict]] = [[] for _ in cfgs]
         blank = {"grid": np.ones((45, 3), np.float32), "ego": np.zeros(3, np.float32)}
         while any(active):
-            with watch("plumbing"):  # act
+            with watch("acting"):
                 seen = [o if o is not None else blank for o in obs]
-                grid = torch.from_numpy(np.stack([o["grid"] for o in seen]))
-                ego = torch.from_numpy(np.stack([o["ego"] for o in seen]))
+                grid = torch.from_numpy(np.stack([o["grid"] for o in seen])).to(device)
+                ego = torch.from_numpy(np.stack([o["ego"] for o in seen])).to(device)
                 eps = [learner.epsilon(a) if active[a] else None for a in range(k_agents)]
                 actions = learner.act(grid, ego, eps)
             with watch("simulation"):
                 steps = laps.step(actions)
-            with watch("plumbing"):  # store
+            with watch("memory"):
                 now = [a for a in range(k_agents) if active[a]]
                 next_obs = [s[0] if s is not None else blank for s in steps]
-                learner.store(_transitions(grid, ego, actions, steps, next_obs), now)
+                learner.store(_transitions(grid, ego, actions, steps, next_obs, device), now)
+                drawn = learner.draw(now)
             with watch("update"):
-                step_losses = learner.update(now, episode)
+                step_losses = learner.learn(drawn, episode)
             for a in now:
                 next_o, reward, terminated, truncated, info = steps[a]
                 returns[a] += float(reward)
@@ -340,15 +377,21 @@ def train_dqn(
     return learner, records, timings
 
 
-def _transitions(grid, ego, actions, steps, next_obs) -> Transitions:
+def _transitions(grid, ego, actions, steps, next_obs, device: torch.device) -> Transitions:
     return Transitions(
         grid=grid,
         ego=ego,
-        action=torch.tensor([a if a is not None else 0 for a in actions], dtype=torch.int64),
-        reward=torch.tensor([s[1] if s is not None else 0.0 for s in steps], dtype=torch.float32),
-        next_grid=torch.from_numpy(np.stack([o["grid"] for o in next_obs])),
-        next_ego=torch.from_numpy(np.stack([o["ego"] for o in next_obs])),
-        terminated=torch.tensor([bool(s[2]) if s is not None else False for s in steps]),
+        action=torch.tensor(
+            [a if a is not None else 0 for a in actions], dtype=torch.int64, device=device
+        ),
+        reward=torch.tensor(
+            [s[1] if s is not None else 0.0 for s in steps], dtype=torch.float32, device=device
+        ),
+        next_grid=torch.from_numpy(np.stack([o["grid"] for o in next_obs])).to(device),
+        next_ego=torch.from_numpy(np.stack([o["ego"] for o in next_obs])).to(device),
+        terminated=torch.tensor(
+            [bool(s[2]) if s is not None else False for s in steps], device=device
+        ),
     )
 
 

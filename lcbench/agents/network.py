@@ -218,12 +218,14 @@ class StackedQNet:
             offset += size
 
     @classmethod
-    def from_nets(cls, nets: list[LaneChangeQNet], requires_grad: bool = True) -> StackedQNet:
+    def from_nets(
+        cls, nets: list[LaneChangeQNet], requires_grad: bool = True, device="cpu"
+    ) -> StackedQNet:
         with torch.no_grad():
             rows = [
                 torch.cat([v.reshape(-1) for v in stacked_params(net).values()]) for net in nets
             ]
-        return cls(torch.stack(rows), requires_grad, nets[0].network)
+        return cls(torch.stack(rows).to(device), requires_grad, nets[0].network)
 
     def flat_grad(self, grads: list[torch.Tensor]) -> torch.Tensor:
         """The gradients of `params` (in their order) as one (K, PARAMETERS) tensor."""

@@ -23,7 +23,7 @@ class StackedAdam:
         self.lr, (self.beta1, self.beta2), self.eps = lr, betas, eps
         self.exp_avg = torch.zeros_like(params)
         self.exp_avg_sq = torch.zeros_like(params)
-        self.steps = torch.zeros(params.shape[0], 1, dtype=torch.float64)
+        self.steps = torch.zeros(params.shape[0], 1, dtype=torch.float64, device=params.device)
 
     @torch.no_grad()
     def step(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
@@ -55,8 +55,8 @@ class StackedAdam:
 
     def state_dict(self, agent: int) -> dict:
         return {
-            "exp_avg": self.exp_avg[agent].clone(),
-            "exp_avg_sq": self.exp_avg_sq[agent].clone(),
+            "exp_avg": self.exp_avg[agent].to("cpu", copy=True),
+            "exp_avg_sq": self.exp_avg_sq[agent].to("cpu", copy=True),
             "steps": float(self.steps[agent]),
         }
 

@@ -46,19 +46,22 @@ class StackedMemory:
     2) goes to the lane-change memory, the rest to the keep-lane one, and a batch is half from
     each, so rare lane changes are not drowned out; else one uniform memory."""
 
-    def __init__(self, agents: int, size: int, batch_size: int, two: bool = True) -> None:
-        self.agents, self.size = agents, size
+    def __init__(
+        self, agents: int, size: int, batch_size: int, two: bool = True, device="cpu"
+    ) -> None:
+        self.agents, self.size, self.device = agents, size, torch.device(device)
         self.names = ("lane_change", "keep_lane") if two else ("all",)
         self.per = batch_size // len(self.names)
         self.data = {
             name: {
-                f: torch.zeros(agents, size, *shape, dtype=dtype)
+                f: torch.zeros(agents, size, *shape, dtype=dtype, device=self.device)
                 for f, (shape, dtype) in FIELDS.items()
             }
             for name in self.names
         }
-        self.count = {name: torch.zeros(agents, dtype=torch.int64) for name in self.names}
-        self.cursor = {name: torch.zeros(agents, dtype=torch.int64) for name in self.names}
+        zeros = {"dtype": torch.int64, "device": self.device}
+        self.count = {name: torch.zeros(agents, **zeros) for name in self.names}
+        self.cursor = {name: torch.zeros(agents, **zeros) for name in self.names}
 
     def add(self, t: Transitions, agents: torch.Tensor) -> None:
         """Store t's row k for each agent k in `agents` (a 1-D index tensor)."""
@@ -78,21 +81,23 @@ class StackedMemory:
 
     def ready(self) -> torch.Tensor:
         """(K,) True for the agents whose every memory holds its share of a batch."""
-        ok = torch.ones(self.agents, dtype=torch.bool)
+        ok = torch.ones(self.agents, dtype=torch.bool, device=self.device)
         for name in self.names:
             ok &= self.count[name] >= self.per
         return ok
 
     def sample(self, ready: torch.Tensor, generators: list[torch.Generator]) -> Transitions:
         """A batch (K, batch) per agent: each ready agent draws, with its own generator,
-        uniformly with replacement from each memory; the others get row 0 (to be masked)."""
+        uniformly with replacement from each memory; the others get row 0 (to be masked).
+        The draws are made on CPU (the generators'), then the indices go to the device."""
         parts = []
+        agent = torch.arange(self.agents, device=self.device).unsqueeze(1)
         for name in self.names:
             index = torch.zeros(self.agents, self.per, dtype=torch.int64)
             counts = self.count[name].tolist()
             for k in ready.nonzero().flatten().tolist():
                 index[k] = torch.randint(counts[k], (self.per,), generator=generators[k])
-            agent = torch.arange(self.agents).unsqueeze(1)
+            index = index.to(self.device)
             parts.append({f: column[agent, index] for f, column in self.data[name].items()})
         return Transitions(**{f: torch.cat([p[f] for p in parts], dim=1) for f in FIELDS})
 
@@ -105,7 +110,10 @@ class StackedMemory:
         for name in self.names:
             n = int(self.count[name][agent])
             out[name] = {
-                "data": {f: column[agent, :n].clone() for f, column in self.data[name].items()},
+                "data": {
+                    f: column[agent, :n].to("cpu", copy=True)
+                    for f, column in self.data[name].items()
+                },
                 "count": n,
                 "cursor": int(self.cursor[name][agent]),
             }

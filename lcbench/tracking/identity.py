@@ -77,6 +77,8 @@ def config_hash(cfg: Config, stage: str = "train") -> str:
         _drop(values, key)
     if stage == "test":
         values["test"] = {k: v for k, v in test.items() if k not in TEST_NOT_HASHED}
+    if values.get("device", "cpu") == "cpu":  # the default: hashed as before the key existed
+        values.pop("device", None)
     values["semantics"] = semantics_of(cfg)
     blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
