@@ -1,0 +1,144 @@
+"""End to end at toy scale: the calibration and claims sweeps (the published code's world with
+its learner among them) into a temp store, then the report's claims matrix, one-at-a-time and
+calibration tables, each checked against the runs' own episodes read back from MLflow."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+REPO = Path(__file__).resolve().parents[1]
+WORLDS = ["default", "no_yield", "struck_stay", "original_code"]
+
+pytestmark = pytest.mark.slow
+
+
+def _run(args, uri, timeout=1800):
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "MLFLOW_TRACKING_URI": uri}
+    proc = subprocess.run(
+        [sys.executable, "-m", *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    root = tmp_path_factory.mktemp("claims")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    for experiment in ("smoke_calibration", "smoke_claims"):
+        _run(
+            [
+                "pipelines.train",
+                "--multirun",
+                f"experiment={experiment}",
+                "hydra.launcher.n_jobs=2",
+                f"hydra.sweep.dir={root / experiment}",
+            ],
+            uri,
+        )
+    out = root / "report"
+    _run(
+        [
+            "pipelines.report",
+            f"out_dir={out}",
+            "claims_experiments=[smoke_claims]",
+            f"claims_worlds=[{','.join(WORLDS)}]",
+            "one_at_a_time_worlds=[default,no_yield,struck_stay]",
+            "calibration_experiment=smoke_calibration",
+            "bootstrap.n_resamples=500",
+            "gif.enabled=false",
+        ],
+        uri,
+    )
+    client = MlflowClient(tracking_uri=uri)
+    return client, client.get_experiment_by_name("lcbench").experiment_id, out
+
+
+def _test_means(client, exp_id, world, method, metric, experiment="smoke_claims"):
+    """Per seed: the mean of a test run's per-episode metric, read from MLflow."""
+    runs = client.search_runs(
+        [exp_id],
+        f"tags.`lcbench.world` = '{world}' and tags.`lcbench.method` = '{method}' and "
+        f"tags.`lcbench.stage` = 'test' and tags.`lcbench.experiment` = '{experiment}'",
+    )
+    out = {}
+    for run in runs:
+        history = client.get_metric_history(run.info.run_id, f"test/{metric}")
+        out[int(run.data.tags["lcbench.seed"])] = np.mean([m.value for m in history])
+    return out
+
+
+def test_the_claims_matrix_is_the_runs_paired_differences(smoke):
+    client, exp_id, out = smoke
+    matrix = {(r["world"], r["claim"]): r for r in _rows(out / "claims_matrix.csv")}
+    assert {w for w, _ in matrix} == set(WORLDS) and len(matrix) == 5 * len(WORLDS)
+    for world in WORLDS:
+        for claim, metric, baseline in (
+            ("C3", "lane_changes", "dqn"),
+            ("C4", "avg_speed_mph", "rules_only"),
+        ):
+            a = _test_means(client, exp_id, world, "rule_dqn", metric)
+            b = _test_means(client, exp_id, world, baseline, metric)
+            assert sorted(a) == sorted(b) == [0, 1]
+            expected = np.mean([a[s] - b[s] for s in (0, 1)])
+            row = matrix[(world, claim)]
+            assert float(row["difference"]) == pytest.approx(expected), (world, claim)
+            assert int(row["n_seeds"]) == 2 and row["verdict"] in (
+                "holds",
+                "reversed",
+                "not resolved",
+            )
+
+
+def test_the_code_world_runs_the_code_learner_and_world(smoke):
+    client, exp_id, _ = smoke
+    runs = client.search_runs(
+        [exp_id], "tags.`lcbench.world` = 'original_code' and tags.`lcbench.stage` = 'train'"
+    )
+    assert len(runs) == 4  # dqn and rule_dqn, 2 seeds
+    for run in runs:
+        p = run.data.params
+        assert p["agent.network"] == "keras_as_run" and p["agent.updates_per_decision"] == "16"
+        assert (
+            p["agent.epsilon.schedule"] == "staged" and p["env.ego_speed_rule"] == "original_code"
+        )
+        assert p["env.traffic_sees_ego"] == "False" and p["env.collision_shape"] == "box"
+        assert p["env.reward"] == "original_code" and p["env.lap_length_m"] == "300.0"
+
+
+def test_the_one_at_a_time_table_and_the_calibration(smoke):
+    client, exp_id, out = smoke
+    rows = {(r["world"], r["method"]): r for r in _rows(out / "one_at_a_time.csv")}
+    assert set(rows) == {
+        (w, m) for w in ("default", "no_yield", "struck_stay") for m in ("dqn", "rule_dqn")
+    }
+    assert float(rows["default", "dqn"]["avg_speed_mph_delta"]) == 0.0
+    a = _test_means(client, exp_id, "no_yield", "dqn", "avg_speed_mph")
+    b = _test_means(client, exp_id, "default", "dqn", "avg_speed_mph")
+    assert float(rows["no_yield", "dqn"]["avg_speed_mph_delta"]) == pytest.approx(
+        np.mean([a[s] - b[s] for s in (0, 1)])
+    )
+    calibration = _rows(out / "calibration.csv")
+    assert len(calibration) == 2 * 2 * 2 * 2  # density x speeds x yields x two baselines
+    for row in calibration:
+        assert float(row["sensed_vehicles"]) >= 0 and float(row["avg_speed_mph"]) > 0
+    page = (out / "index.html").read_text()
+    assert "Claims matrix" in page and "Calibration" in page
