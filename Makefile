@@ -11,8 +11,9 @@ export MPLBACKEND := Agg
 
 .PHONY: help setup test test-fast lint format bench smoke reproduce ablation report results ui server clean mutate
 SMOKE := outputs/smoke
-# the smoke sweeps' claims, one-at-a-time and calibration sections (their worlds, at toy scale)
-SMOKE_REPORT := "claims_experiments=[smoke_claims]","claims_worlds=[default,no_yield,struck_stay,original_code]","one_at_a_time_worlds=[default,no_yield,struck_stay]","calibration_experiment=smoke_calibration"
+# the smoke sweeps' claims, one-at-a-time and calibration sections (their worlds, at toy scale;
+# the default world's runs are the smoke experiment's, found again by smoke_claims)
+SMOKE_REPORT := "claims_experiments=[smoke,smoke_claims]","claims_worlds=[default,no_yield,struck_stay,original_code]","one_at_a_time_worlds=[default,no_yield,struck_stay]","calibration_experiment=smoke_calibration"
 PORT ?= 5000
 MODEL ?= models:/lcbench-rule-dqn/latest
 MUTATE_JOBS ?= 2
