@@ -1,9 +1,12 @@
-"""Environment throughput: a full lap of `lcbench/LaneChange-v0` per traffic core, and stock
-`highway-v0` with the same lanes, vehicle count and simulation frequency, side by side.
+"""What `make bench` measures. Environment throughput: a full lap of `lcbench/LaneChange-v0`
+per traffic core, and stock `highway-v0` with the same lanes, vehicle count and simulation
+frequency, side by side. Training throughput: a short train stage (`training_throughput`), K
+seeds trained together by `train_dqn` with either learner (`batched_training`), and the peer,
+Stable-Baselines3's DQN with the same network on the same env (`sb3_throughput`, optional).
 
-Every function here is importable and returns plain numbers, so another section (for example
-training throughput) can be added next to these without touching them; `format_result` (per
-run) and `format_comparison` (ratios) give the lines `python -m pipelines.bench` prints.
+Every function here is importable and returns plain numbers, so a section can be added next to
+these without touching them; the `format_*` functions give the lines `python -m pipelines.bench`
+prints.
 """
 
 from __future__ import annotations
@@ -286,15 +289,23 @@ class TrainingThroughput:
         return self.projected_s(decisions) * self.wall_s / self.cpu_s
 
 
-def forward_flop(batch: int) -> float:
-    """Multiply-adds x 2 of one forward pass of docs/paper.md's network (valid convolutions)."""
-    from lcbench.agents.network import GRID_SHAPE, N_ACTIONS
+def forward_flop(batch: int, network: str = "paper") -> float:
+    """Multiply-adds x 2 of one forward pass of docs/paper.md's network (valid convolutions), or
+    of the published code's as Keras built it (`keras_as_run`: conv2 and conv3 over conv1's
+    output read as a 64 x 42 image of 2 channels, 61 x 41 positions, a 7,503-wide flatten)."""
+    from lcbench.agents.network import GRID_SHAPE, KERAS_CONV_OUT, KERAS_IMAGE, N_ACTIONS
 
     rows, cols = GRID_SHAPE
     conv1 = (rows - 3) * (cols - 1) * 64 * (1 * 4 * 2)
-    conv2 = (rows - 6) * (cols - 2) * 64 * (64 * 4 * 2)
-    conv3 = (rows - 6) * (cols - 2) * 3 * 64
-    flat = 3 * (rows - 6) * (cols - 2) + 3
+    if network == "keras_as_run":
+        positions = KERAS_IMAGE[0] * KERAS_IMAGE[1]
+        conv2 = positions * 64 * (2 * 4 * 2)
+        conv3 = positions * 3 * 64
+        flat = KERAS_CONV_OUT + 3
+    else:
+        conv2 = (rows - 6) * (cols - 2) * 64 * (64 * 4 * 2)
+        conv3 = (rows - 6) * (cols - 2) * 3 * 64
+        flat = 3 * (rows - 6) * (cols - 2) + 3
     head = flat * 256 + 256 * 64 + 64 * N_ACTIONS
     return 2.0 * batch * (conv1 + conv2 + conv3 + head)
 
@@ -416,4 +427,406 @@ def format_training(result: TrainingThroughput) -> list[str]:
         f" {r.projected_s(lo, ISSUE_FLOP_BOUND_MS) / 60:.1f}-"
         f"{r.projected_s(hi, ISSUE_FLOP_BOUND_MS) / 60:.1f} min",
     ]
+    return lines
+
+
+# ----------------------------------------------------------------------------- batched training
+# K agents (seeds) trained in one process by `train_dqn`, the engine every train job uses
+# (K = 1 is today's single-seed path), timed by part with its own Stopwatch; and the peer,
+# Stable-Baselines3's DQN with the same network on the same env. CPU time is time.process_time
+# of this process: the steadier figure while other work shares the machine.
+BATCHED_PARTS = ("simulation", "acting", "memory", "update", "checkpoint", "other")
+WARM_DECISIONS = 60  # the warm-up lap: every agent's two memories past half a batch (8 + 8)
+SB3_INSTALL = "pip install 'stable-baselines3>=2.9,<3' (the dev extra: make setup installs it)"
+
+
+@dataclass
+class BatchedThroughput:
+    """One measured `train_dqn` call: K agents, each `decisions / agents` decisions after a
+    warm-up lap, every one of them with its round of updates; CPU seconds by part."""
+
+    learner: str  # paper or code
+    network: str
+    agents: int
+    decisions: int  # over all agents
+    updates: int  # gradient steps over all agents
+    updates_per_decision: int
+    batch_size: int
+    wall_s: float
+    cpu_s: float
+    cpu_parts: dict[str, float]  # BATCHED_PARTS
+    tensor_bytes: int  # the learner's tensors: parameters, target, Adam, memories
+    rss_bytes: int  # this process's resident memory after the call, the learner alive
+    peak_rss_bytes: int  # this process's peak so far
+
+    @property
+    def decisions_per_cpu_s(self) -> float:
+        """Agent-decisions per CPU-second: total decisions / total CPU seconds."""
+        return self.decisions / self.cpu_s if self.cpu_s > 0 else float("nan")
+
+    @property
+    def rounds(self) -> int:
+        return self.updates // self.updates_per_decision
+
+    @property
+    def all_updated(self) -> bool:
+        return self.updates == self.decisions * self.updates_per_decision
+
+    def cpu_ms_per_decision(self, part: str | None = None) -> float:
+        seconds = self.cpu_s if part is None else self.cpu_parts[part]
+        return 1e3 * seconds / self.decisions if self.decisions else float("nan")
+
+    def update_cpu_ms_per_round(self) -> float:
+        """CPU ms of one agent's round of updates (one decision's: draw excluded)."""
+        return 1e3 * self.cpu_parts["update"] / self.rounds if self.rounds else float("nan")
+
+
+def learner_tensor_bytes(learner) -> int:
+    """Bytes of a DQNLearner's tensors: online and target parameters, Adam's moments and step
+    counts, and the memories (preallocated at `memory_size`, so this is a whole run's)."""
+    tensors = [learner.online.flat, learner.target.flat]
+    tensors += [learner.adam.exp_avg, learner.adam.exp_avg_sq, learner.adam.steps]
+    for name in learner.memory.names:
+        tensors += list(learner.memory.data[name].values())
+        tensors += [learner.memory.count[name], learner.memory.cursor[name]]
+    return sum(t.numel() * t.element_size() for t in tensors)
+
+
+def process_memory() -> tuple[int, int]:
+    """(resident, peak resident) bytes of this process (Linux /proc; else the peak twice)."""
+    try:
+        fields = dict(line.split(":", 1) for line in open("/proc/self/status").read().splitlines())
+        return tuple(int(fields[key].split()[0]) * 1024 for key in ("VmRSS", "VmHWM"))
+    except (OSError, KeyError, ValueError):
+        import resource
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        return peak, peak
+
+
+def _seeded(cfg, seed: int):
+    import copy
+
+    out = copy.deepcopy(cfg)
+    out.seed = seed
+    return out
+
+
+def batched_training(
+    base,
+    agents: int,
+    decisions: int,
+    seed: int = 0,
+    learner: str = "paper",
+    warm_decisions: int = WARM_DECISIONS,
+) -> BatchedThroughput:
+    """Train `agents` seeds (seed, seed + 1, ...) of config `base` together with `train_dqn`
+    for about `decisions` decisions each, and time it.
+
+    A warm-up lap first fills every agent's memories (its updates switched off by a batch no
+    memory can hold, so it costs only the simulation); the measured lap resumes from its
+    checkpoints through train_dqn's own resume, so every measured decision has its round of
+    updates, as nearly all of a 35,000-decision run's do. The lap is shortened to the
+    decisions asked for; the measured call checkpoints once at its end (built and saved to
+    memory, as the train stage's checkpoint is before its upload)."""
+    import copy
+    import io
+
+    import torch
+
+    from lcbench.agents.dqn import train_dqn
+    from lcbench.process import configure_process
+    from lcbench.timing import Stopwatch
+
+    previous_threads = torch.get_num_threads()
+    configure_process(base.threads)
+    seeds = [seed + i for i in range(agents)]
+    warm = copy.deepcopy(base)
+    warm.agent.batch_size = 2 * warm.agent.memory_size + 2  # never ready: no updates
+    warm.agent.updates_per_decision, warm.agent.update_batch = 1, None
+    warm.env.lap_length_m = max(50.0, warm_decisions * METRES_PER_DECISION)
+    warm.train.episodes = warm.train.checkpoint_every = 1
+    warmed: dict[int, dict] = {}
+    train_dqn(
+        [_seeded(warm, s) for s in seeds],
+        lambda agent, checkpoint, _records: warmed.__setitem__(agent, checkpoint),
+        progress=False,
+    )
+    measured = copy.deepcopy(base)
+    measured.env.lap_length_m = max(50.0, decisions * METRES_PER_DECISION)
+    measured.train.episodes = measured.train.checkpoint_every = 2  # the warm lap + this one
+    watch = Stopwatch()
+    start = time.perf_counter()
+    trained, _, timings = train_dqn(
+        [_seeded(measured, s) for s in seeds],
+        lambda _agent, checkpoint, _records: torch.save(checkpoint, io.BytesIO()),
+        resumes=[warmed[a] for a in range(agents)],
+        progress=False,
+        watch=watch,
+    )
+    wall = time.perf_counter() - start
+    rss, peak = process_memory()
+    torch.set_num_threads(previous_threads)
+    cpu = watch.cpu["total"]
+    parts = {p: watch.cpu[p] for p in BATCHED_PARTS[:-1]}
+    parts["other"] = cpu - sum(parts.values())
+    return BatchedThroughput(
+        learner=learner,
+        network=base.agent.network,
+        agents=agents,
+        decisions=sum(t["decisions"] for t in timings),
+        updates=sum(t["updates"] for t in timings),
+        updates_per_decision=base.agent.updates_per_decision,
+        batch_size=base.agent.batch_size,
+        wall_s=wall,
+        cpu_s=cpu,
+        cpu_parts=parts,
+        tensor_bytes=learner_tensor_bytes(trained),
+        rss_bytes=rss,
+        peak_rss_bytes=peak,
+    )
+
+
+def _mb(n: float) -> str:
+    return f"{n / 2**20:.1f} MB"
+
+
+def format_batched(results: list[BatchedThroughput], gflops: float) -> list[str]:
+    """One block per learner: per K the agent-decisions per CPU-second, the CPU shares by part,
+    one agent's update round against its FLOP bound, and memory; then where batching paid."""
+    lines = []
+    for name in dict.fromkeys(r.learner for r in results):
+        runs = [r for r in results if r.learner == name]
+        first = runs[0]
+        flop = PASSES_PER_UPDATE * forward_flop(first.batch_size, first.network)
+        bound_ms = 1e3 * flop / (1e9 * gflops)
+        steps, size = first.updates_per_decision, first.batch_size // first.updates_per_decision
+        lines.append(
+            f"{name} learner ({first.network} network; per decision {steps} gradient"
+            f" step{'s' * (steps > 1)} of {size} transition{'s' * (size > 1)} from one"
+            f" {first.batch_size}-transition draw): {first.decisions // first.agents} decisions"
+            " per agent after a warm-up lap"
+        )
+        base = runs[0]
+        for r in runs:
+            shares = ", ".join(f"{p} {100 * r.cpu_parts[p] / r.cpu_s:.0f}%" for p in BATCHED_PARTS)
+            gain = r.decisions_per_cpu_s / base.decisions_per_cpu_s
+            lines += [
+                f"  K={r.agents}: {r.decisions_per_cpu_s:.1f} agent-decisions per CPU-second"
+                f" ({gain:.2f}x K={base.agents}; {r.cpu_ms_per_decision():.2f} ms CPU per"
+                f" agent-decision; {r.cpu_s:.1f} s CPU, {r.wall_s:.1f} s wall,"
+                f" {r.decisions} decisions, {r.updates} updates)",
+                f"    CPU shares: {shares}",
+                f"    one agent's update round: {r.update_cpu_ms_per_round():.2f} ms CPU"
+                f" (FLOP bound {bound_ms:.2f} ms: {PASSES_PER_UPDATE} passes x"
+                f" {forward_flop(r.batch_size, r.network) / 1e6:.1f} MFLOP at"
+                f" {gflops:.0f} GFLOP/s; {r.update_cpu_ms_per_round() / bound_ms:.1f}x)",
+                f"    memory: learner tensors {_mb(r.tensor_bytes)}"
+                f" ({_mb(r.tensor_bytes / r.agents)} per agent: parameters, target, Adam,"
+                f" memories at full size); process RSS {_mb(r.rss_bytes)},"
+                f" peak {_mb(r.peak_rss_bytes)}",
+            ]
+            if not r.all_updated:
+                lines.append("    (some measured decisions had no update: warm-up too short)")
+        last = runs[-1]
+        if last is not base:
+            moved = ", ".join(
+                f"{p} {base.cpu_ms_per_decision(p):.2f} -> {last.cpu_ms_per_decision(p):.2f}"
+                for p in BATCHED_PARTS
+            )
+            lines.append(
+                f"  CPU ms per agent-decision by part, K={base.agents} -> K={last.agents}: {moved}"
+            )
+    return lines
+
+
+def mean_epsilon(cfg, decisions: int) -> float:
+    """The mean exploration rate of the report's schedule over a run of `decisions` rounds."""
+    from lcbench.agents.epsilon import epsilon_report
+
+    e = cfg.agent.epsilon
+    return sum(epsilon_report(n, e.start, e.decay, e.floor) for n in range(decisions)) / decisions
+
+
+@dataclass
+class PeerThroughput:
+    """Stable-Baselines3's DQN on the same env and network: its `learn` timed after a warm-up."""
+
+    version: str
+    decisions: int
+    updates: int
+    wall_s: float
+    cpu_s: float
+    simulation_cpu_s: float  # inside env.step / env.reset
+    train_cpu_s: float  # inside DQN.train (sampling its buffer and the gradient step)
+    exploration: float
+    parameters: int  # of SB3's Q-network: lcbench's network's own
+
+    @property
+    def decisions_per_cpu_s(self) -> float:
+        return self.decisions / self.cpu_s if self.cpu_s > 0 else float("nan")
+
+    def cpu_ms_per_decision(self, seconds: float | None = None) -> float:
+        return 1e3 * (self.cpu_s if seconds is None else seconds) / self.decisions
+
+
+def _import_sb3():
+    """stable_baselines3, or ImportError (it is optional: the dev extra)."""
+    import stable_baselines3
+
+    return stable_baselines3
+
+
+def sb3_throughput(
+    base, decisions: int, seed: int = 0, warm_decisions: int = WARM_DECISIONS
+) -> PeerThroughput | None:
+    """SB3's DQN with lcbench's LaneChangeQNet (as its Q-network: the features extractor is the
+    whole network, SB3's head an identity), base's batch size, learning rate, discount, memory
+    size and target copy interval, one gradient step per decision, on lcbench/LaneChange-v0
+    with base's env (the lap shortened alike); None where SB3 is not installed.
+
+    Its exploration is held at the mean ε of a 34,000-decision paper run: SB3 skips its forward
+    pass when it explores, so at the bench's early ε ≈ 1 it would hardly ever act greedily."""
+    try:
+        sb3 = _import_sb3()
+    except ImportError:
+        return None
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+    from stable_baselines3.dqn.policies import DQNPolicy
+    from torch import nn
+
+    from lcbench.agents.network import LaneChangeQNet
+    from lcbench.process import configure_process
+
+    network = base.agent.network
+
+    class LaneChangeFeatures(BaseFeaturesExtractor):
+        def __init__(self, observation_space) -> None:
+            super().__init__(observation_space, features_dim=3)
+            self.net = LaneChangeQNet(network)
+
+        def forward(self, observations: dict) -> torch.Tensor:
+            return self.net(observations["grid"], observations["ego"])
+
+    class LaneChangePolicy(DQNPolicy):
+        def make_q_net(self):
+            q_net = super().make_q_net()
+            q_net.q_net = nn.Identity()  # the features are the Q-values
+            return q_net
+
+    clock = {"simulation": 0.0, "train": 0.0}
+
+    class Timed(gym.Wrapper):
+        def step(self, action):
+            start = time.process_time()
+            try:
+                return self.env.step(action)
+            finally:
+                clock["simulation"] += time.process_time() - start
+
+        def reset(self, **kwargs):
+            start = time.process_time()
+            try:
+                return self.env.reset(**kwargs)
+            finally:
+                clock["simulation"] += time.process_time() - start
+
+    previous_threads = torch.get_num_threads()
+    configure_process(base.threads)
+    lap = max(50.0, (warm_decisions + decisions) * METRES_PER_DECISION)
+    env = Timed(gym.make(ENV_ID, config={**base.env.as_dict(), "lap_length_m": lap}))
+    agent, epsilon = base.agent, mean_epsilon(base, sum(PAPER_RUN_DECISIONS) // 2)
+    model = DQN(
+        LaneChangePolicy,
+        env,
+        learning_rate=agent.lr,
+        buffer_size=agent.memory_size,
+        learning_starts=warm_decisions,
+        batch_size=agent.batch_size,
+        tau=1.0,
+        gamma=agent.gamma,
+        train_freq=1,
+        gradient_steps=agent.updates_per_decision,
+        target_update_interval=agent.target_update_every,
+        exploration_initial_eps=epsilon,
+        exploration_final_eps=epsilon,
+        policy_kwargs={"features_extractor_class": LaneChangeFeatures},
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
+    model.learn(total_timesteps=warm_decisions)  # fills the buffer; not timed
+    train = model.train
+
+    def timed_train(*args, **kwargs):
+        start = time.process_time()
+        try:
+            return train(*args, **kwargs)
+        finally:
+            clock["train"] += time.process_time() - start
+
+    model.train = timed_train
+    clock.update(simulation=0.0, train=0.0)
+    updates_before = model._n_updates
+    start, start_cpu = time.perf_counter(), time.process_time()
+    model.learn(total_timesteps=decisions, reset_num_timesteps=False)
+    wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    torch.set_num_threads(previous_threads)
+    env.close()
+    return PeerThroughput(
+        version=sb3.__version__,
+        decisions=decisions,
+        updates=model._n_updates - updates_before,
+        wall_s=wall,
+        cpu_s=cpu,
+        simulation_cpu_s=clock["simulation"],
+        train_cpu_s=clock["train"],
+        exploration=epsilon,
+        parameters=sum(p.numel() for p in model.q_net.parameters()),
+    )
+
+
+def format_peer(peer: PeerThroughput | None) -> list[str]:
+    if peer is None:
+        return [f"SB3 peer: skipped, stable_baselines3 is not installed ({SB3_INSTALL})"]
+    rest = peer.cpu_s - peer.simulation_cpu_s - peer.train_cpu_s
+    return [
+        f"SB3 peer (stable-baselines3 {peer.version} DQN, lcbench's paper network as its"
+        f" Q-network ({peer.parameters:,} parameters), the same env, batch, lr, gamma, memory"
+        f" size and target copies; ε held at {peer.exploration:.2f}, a paper run's mean):",
+        f"  {peer.decisions_per_cpu_s:.1f} decisions per CPU-second"
+        f" ({peer.cpu_ms_per_decision():.2f} ms CPU per decision; {peer.cpu_s:.1f} s CPU,"
+        f" {peer.wall_s:.1f} s wall, {peer.decisions} decisions, {peer.updates} updates)",
+        f"  CPU ms per decision: simulation {peer.cpu_ms_per_decision(peer.simulation_cpu_s):.2f},"
+        f" training step (buffer sample, update, target copy)"
+        f" {peer.cpu_ms_per_decision(peer.train_cpu_s):.2f},"
+        f" acting, buffer and bookkeeping {peer.cpu_ms_per_decision(rest):.2f}",
+        "  not the same: SB3's loss is Huber with gradients clipped at norm 10 (lcbench: squared"
+        " error, no clipping), one uniform memory (lcbench: two, half of each batch from each)",
+    ]
+
+
+GOALS = (  # (what, numerator, denominator, goal): issue 11, by agent-decisions per CPU-second
+    ("K=1 paper learner over SB3", ("paper", 1), "sb3", 1.3),
+    ("K=5 paper learner over K=1 (today's path)", ("paper", 5), ("paper", 1), 2.5),
+    ("K=5 paper learner over SB3", ("paper", 5), "sb3", 2.5),
+    ("K=5 code learner over K=1", ("code", 5), ("code", 1), 4.0),
+)
+
+
+def format_goals(results: list[BatchedThroughput], peer: PeerThroughput | None) -> list[str]:
+    """Each goal's ratio and whether it is met; a goal whose runs are missing says so."""
+    rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}
+    if peer is not None:
+        rates["sb3"] = peer.decisions_per_cpu_s
+    lines = ["Goals (issue 11), by agent-decisions per CPU-second:"]
+    for what, top, bottom, goal in GOALS:
+        if top not in rates or bottom not in rates:
+            lines.append(f"  {what}: not measured (goal >= {goal}x)")
+            continue
+        ratio = rates[top] / rates[bottom]
+        verdict = "met" if ratio >= goal else "not met"
+        lines.append(f"  {what}: {ratio:.2f}x (goal >= {goal}x): {verdict}")
     return lines

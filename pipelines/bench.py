@@ -1,18 +1,32 @@
 """`python -m pipelines.bench` (`make bench`): environment and training throughput here.
 
-Measured in one run, printed as each part finishes: a full lap of lcbench/LaneChange-v0 at the
-default density with the fast traffic core, the same with the SUMO core (as many decisions as
-the fast core's line: `fast_decisions`) beside it, the same with the stock (highway-env) core, and
-stock highway-v0 with the same lanes, vehicle count and simulation frequency; then the ratios
-and where the comparison is unfair; then a short DQN training stage (TorchRL, a temp SQLite
-MLflow store) with its rates, per-update cost, time shares and the projected 100-episode paper
-run. Everything it measures is `lcbench.bench`.
+Measured in one run, printed as each part finishes:
+- a full lap of lcbench/LaneChange-v0 at the default density with the fast traffic core, the
+  same with the SUMO core (as many decisions as the fast core's line: `fast_decisions`) beside
+  it, the same with the stock (highway-env) core, and stock highway-v0 with the same lanes,
+  vehicle count and simulation frequency; then the ratios and where the comparison is unfair;
+- a short DQN training stage (TorchRL, a temp SQLite MLflow store) with its rates, per-update
+  cost, time shares and the projected 100-episode paper run;
+- batched training (issue 11): `train_dqn`, the engine of every train job, with K seeds in one
+  process for each K of `batched_agents` (1 is today's single-seed path), with the paper
+  learner (agent defaults; `batched_decisions` per agent) and the published code's
+  (agent=original_code: 16 single-transition steps per decision, the Keras network; slow, so
+  `code_decisions` per agent), each after an unmeasured warm-up lap that fills the memories:
+  agent-decisions per CPU-second, CPU shares by part (simulation, acting, memory, update,
+  checkpoint, other), one agent's update round against its FLOP bound, and memory per K (the
+  learner's tensors, linear in K, and the process's RSS);
+- the peer: Stable-Baselines3's DQN with lcbench's network on the same env and
+  hyperparameters (`sb3_decisions`), timed the same way; one line saying it is skipped where
+  stable_baselines3 is not installed (it is in the dev extra);
+- the ratios against issue 11's goals, each met or not.
+Everything it measures is `lcbench.bench`. CPU time is this process's (time.process_time): on a
+shared machine the steadier figure; wall time is printed beside it.
 
-    python -m pipelines.bench                                  # full laps (~1.5 min in all)
-    python -m pipelines.bench stock_decisions=60 highway_decisions=100   # quicker
+    python -m pipelines.bench                                  # everything (a few minutes)
+    python -m pipelines.bench stock_decisions=60 highway_decisions=100 code_decisions=4
 
 Overrides are Hydra's, checked against `BenchConfig`; the bench leaves no files (the training
-section's MLflow store lives in a temp dir).
+section's MLflow store lives in a temp dir, the batched section's checkpoints in memory).
 """
 
 from __future__ import annotations
@@ -23,7 +37,9 @@ import sys
 from omegaconf import OmegaConf
 
 from lcbench import bench
-from pipelines._common import compose_config, precheck
+from lcbench.config import Config
+from lcbench.env import EnvConfig
+from pipelines._common import compose_config, precheck, to_config
 from pipelines.schema import BenchConfig
 
 
@@ -49,6 +65,36 @@ def run(c: BenchConfig, out=print) -> None:
         c.train_decisions, c.seed, env, c.train_episodes, c.train_threads
     )
     out("\n".join(bench.format_training(training)))
+    learners = learner_configs(c)
+    gflops = bench.gemm_gflops()
+    out(
+        "Batched training (train_dqn: K seeds in one process, one thread; agent-decisions per"
+        " CPU-second = total CPU seconds / (K x decisions); CPU time by time.process_time):"
+    )
+    batched = []
+    for name, decisions in (("paper", c.batched_decisions), ("code", c.code_decisions)):
+        runs = [
+            bench.batched_training(learners[name], k, decisions, c.seed, name, c.warm_decisions)
+            for k in c.batched_agents
+        ]
+        out("\n".join(bench.format_batched(runs, gflops)))
+        batched += runs
+    peer = bench.sb3_throughput(learners["paper"], c.sb3_decisions, c.seed, c.warm_decisions)
+    out("\n".join(bench.format_peer(peer)))
+    out("\n".join(bench.format_goals(batched, peer)))
+
+
+def learner_configs(c: BenchConfig) -> dict[str, Config]:
+    """The runs the batched section trains: the default world with the paper learner (agent
+    defaults) and with the published code's (conf/agent/original_code.yaml), composed as the
+    train entry point composes them, with the bench's env overrides."""
+    out = {}
+    for name, agent in (("paper", "dqn_paper"), ("code", "original_code")):
+        overrides = [f"agent={agent}", f"threads={c.train_threads}", "progress=false"]
+        cfg = to_config(compose_config("config", overrides))
+        cfg.env = EnvConfig.from_dict({**cfg.env.as_dict(), **dict(c.env)})
+        out[name] = cfg
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -57,7 +57,13 @@ class BenchConfig:
     p_change: float = 0.2  # share of decisions that ask for a lane change
     train_decisions: int = 300  # DQN training throughput: about this many decisions ...
     train_episodes: int = 2  # ... over this many (shortened) laps, checkpointed after each
-    train_threads: int = 1  # torch threads of the training section
+    train_threads: int = 1  # torch threads of the training sections
+    # batched training (train_dqn, K seeds in one process) and the SB3 peer
+    batched_agents: list[int] = field(default_factory=lambda: [1, 3, 5])  # the K measured
+    batched_decisions: int = 300  # per agent, the paper learner (agent defaults)
+    code_decisions: int = 8  # per agent, the code learner (agent=original_code): ~0.5 s each
+    warm_decisions: int = 60  # the unmeasured warm-up lap that fills the memories
+    sb3_decisions: int = 300  # SB3's DQN, after as many warm-up decisions
 
 
 @dataclass

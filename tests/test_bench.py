@@ -2,23 +2,41 @@
 
 from __future__ import annotations
 
+import re
+import sys
+
+import pytest
+
 from lcbench import bench
+from lcbench.agents.dqn import DQNLearner
+from lcbench.agents.network import PARAMETERS
+from lcbench.config import AgentConfig
 from pipelines import bench as bench_pipeline
 
+TINY = [
+    "fast_decisions=15",
+    "stock_decisions=5",
+    "highway_decisions=5",
+    "train_decisions=40",
+    "train_episodes=2",
+    "batched_agents=[1,2]",
+    "batched_decisions=20",
+    "code_decisions=2",
+    "warm_decisions=40",
+    "sb3_decisions=20",
+]
 
-def test_every_bench_section_prints():
-    config = bench_pipeline.load_config(
-        [
-            "fast_decisions=15",
-            "stock_decisions=5",
-            "highway_decisions=5",
-            "train_decisions=40",
-            "train_episodes=2",
-        ]
-    )
+
+@pytest.fixture(scope="module")
+def bench_text() -> str:
+    config = bench_pipeline.load_config(TINY)
     lines: list[str] = []
     bench_pipeline.run(config, out=lambda text: lines.extend(text.splitlines()))
-    text = "\n".join(lines)
+    return "\n".join(lines)
+
+
+def test_every_bench_section_prints(bench_text):
+    text = bench_text
     for expected in (
         "lcbench/LaneChange-v0, traffic_core=fast",
         "lcbench/LaneChange-v0, traffic_core=highway_env",
@@ -36,10 +54,84 @@ def test_every_bench_section_prints():
         "projected 100-episode paper run",
         "FLOP bound: 4 passes x 44.0 MFLOP",
         "the paper run at the bound",
+        "Batched training (train_dqn: K seeds in one process",
+        "paper learner (paper network; per decision 1 gradient step of 16 transitions",
+        "code learner (keras_as_run network; per decision 16 gradient steps of 1 transition",
+        "CPU ms per agent-decision by part, K=1 -> K=2:",
+        "Goals (issue 11), by agent-decisions per CPU-second:",
+        "K=1 paper learner over SB3:",
+        "K=5 paper learner over K=1 (today's path): not measured (goal >= 2.5x)",
     ):
         assert expected in text, expected
     assert "nan" not in text.split("DQN training")[1]
+    for learner in ("paper", "code"):
+        block = text.split(f"{learner} learner (")[1]
+        for k in (1, 2):
+            assert re.search(rf"K={k}: \d+\.\d agent-decisions per CPU-second", block), k
+        shares = re.search(r"CPU shares: (.*)", block).group(1)
+        assert [s.split()[0] for s in shares.split(", ")] == list(bench.BATCHED_PARTS)
+        assert "one agent's update round:" in block and "FLOP bound" in block
+    assert "4 passes x 160.7 MFLOP" in text.split("code learner (")[1]  # the Keras network's
+
+
+def test_the_sb3_peer_prints_when_installed(bench_text):
+    pytest.importorskip("stable_baselines3")
+    peer = bench_text.split("SB3 peer (")[1]
+    assert f"({PARAMETERS:,} parameters)" in peer  # lcbench's network, SB3's head an identity
+    assert re.search(r"\d+\.\d decisions per CPU-second", peer)
+    assert "simulation" in peer and "training step" in peer
+    assert re.search(r"K=1 paper learner over SB3: \d+\.\d\dx \(goal >= 1.3x\): (not )?met", peer)
+
+
+def test_memory_grows_linearly_in_k(bench_text):
+    for learner in ("paper", "code"):
+        block = text = bench_text.split(f"{learner} learner (")[1].split(" learner (")[0]
+        found = re.findall(r"learner tensors (\d+\.\d) MB \((\d+\.\d) MB per agent", text)
+        assert len(found) == 2, block
+        (one, per_one), (two, per_two) = (tuple(map(float, f)) for f in found)
+        assert per_one == per_two == one and two == pytest.approx(2 * one, abs=0.11)
+
+
+def test_learner_tensor_bytes_are_linear_in_k():
+    cfg = AgentConfig(memory_size=1000)
+    sizes = [bench.learner_tensor_bytes(DQNLearner(cfg, list(range(k)))) for k in (1, 2, 5)]
+    assert sizes[1] == 2 * sizes[0] and sizes[2] == 5 * sizes[0]
+    # parameters, target and two Adam moments (float32) and two memories of 1000 transitions
+    assert sizes[0] > 4 * 4 * PARAMETERS + 2 * 1000 * (2 * 138 * 4)
+
+
+def test_without_sb3_the_peer_is_one_line_saying_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)  # import fails
+    cfg = bench_pipeline.learner_configs(bench_pipeline.load_config([]))["paper"]
+    peer = bench.sb3_throughput(cfg, decisions=5)
+    assert peer is None
+    lines = bench.format_peer(peer)
+    assert len(lines) == 1 and lines[0].startswith("SB3 peer: skipped")
+    assert "pip install 'stable-baselines3" in lines[0]
+    goals = "\n".join(bench.format_goals([], peer))
+    assert "K=1 paper learner over SB3: not measured (goal >= 1.3x)" in goals
+
+
+def test_goals_say_met_or_not_met():
+    def run(learner: str, agents: int, cpu_s: float) -> bench.BatchedThroughput:
+        return bench.BatchedThroughput(
+            learner, "paper", agents, 100 * agents, 100 * agents, 1, 16, cpu_s, cpu_s, {}, 0, 0, 0
+        )
+
+    peer = bench.PeerThroughput("x", 100, 100, 1.0, 1.0, 0.0, 0.0, 0.2, PARAMETERS)
+    results = [run("paper", 1, 0.5), run("paper", 5, 0.5), run("code", 1, 1.0), run("code", 5, 4.0)]
+    lines = "\n".join(bench.format_goals(results, peer))
+    assert "K=1 paper learner over SB3: 2.00x (goal >= 1.3x): met" in lines
+    assert "K=5 paper learner over K=1 (today's path): 5.00x (goal >= 2.5x): met" in lines
+    assert "K=5 paper learner over SB3: 10.00x (goal >= 2.5x): met" in lines
+    assert "K=5 code learner over K=1: 1.25x (goal >= 4.0x): not met" in lines
 
 
 def test_flop_count_of_the_paper_network():
     assert 43e6 < bench.forward_flop(16) < 46e6  # issue 4's ~45 MFLOP per forward pass
+
+
+def test_flop_count_of_the_keras_network():
+    # per transition: conv1 43,008 + conv2 2,561,024 + conv3 480,192 + head 1,937,920 MACs
+    per = 43_008 + 61 * 41 * 64 * 16 + 61 * 41 * 3 * 64 + (7_506 * 256 + 256 * 64 + 64 * 3)
+    assert bench.forward_flop(16, "keras_as_run") == 2.0 * 16 * per
