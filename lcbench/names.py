@@ -48,39 +48,23 @@ TRIAL_TAG = "lcbench.trial"
 
 # ----------------------------------------------------------------------------- metrics
 # Per-episode metrics, logged as "<stage>/<name>" with step = episode index.
-EPISODE_METRICS = {
-    "train": (
-        "avg_speed_mph",
-        "lane_changes",
-        "lane_change_requests",
-        "illegal_requests",
-        "code_lane_changes",
-        "collisions",
-        "chain_collisions",
-        "return",
-        "epsilon",
-        "rule_vetoes",
-        "decisions",
-        "distance_m",
-        "sensed_vehicles",
-        "updates",
-        "loss",
-    ),
-    "test": (
-        "avg_speed_mph",
-        "lane_changes",
-        "lane_change_requests",
-        "illegal_requests",
-        "code_lane_changes",
-        "collisions",
-        "chain_collisions",
-        "rule_vetoes",
-        "decisions",
-        "distance_m",
-        "sensed_vehicles",
-        "return",
-    ),
-}
+# Both stages': what a lap did (a greedy test lap logs these alone).
+LAP_METRICS = (
+    "avg_speed_mph",
+    "lane_changes",
+    "lane_change_requests",
+    "illegal_requests",
+    "code_lane_changes",
+    "collisions",
+    "chain_collisions",
+    "rule_vetoes",
+    "decisions",
+    "distance_m",
+    "sensed_vehicles",
+    "return",
+)
+# Training adds the learner's state at the episode's end.
+EPISODE_METRICS = {"train": (*LAP_METRICS, "epsilon", "updates", "loss"), "test": LAP_METRICS}
 # The env's running episode totals (info keys) behind the per-episode metrics of both stages.
 EPISODE_INFO = {
     "avg_speed_mph": "episode_avg_speed_mph",

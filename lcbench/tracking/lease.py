@@ -31,7 +31,7 @@ from mlflow.entities import RunTag
 from mlflow.tracking import MlflowClient
 
 from lcbench.names import TAG_PREFIX
-from lcbench.tracking.store import TrackingError, retry
+from lcbench.tracking.store import TrackingError, pid_alive, retry
 
 log = logging.getLogger(__name__)
 
@@ -76,16 +76,6 @@ def _start_ticks(pid: int) -> str | None:
     return stat.rsplit(")", 1)[1].split()[19]  # field 22, counted after "pid (comm)"
 
 
-def _pid_runs(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def me() -> str:
     """This process as an owner: host:pid:start."""
     pid = os.getpid()
@@ -110,7 +100,7 @@ def alive(owner: str | None, heartbeat: str | None) -> bool:
     if host == socket.gethostname():
         if _proc():
             return _start_ticks(pid) == start
-        return _pid_runs(pid)
+        return pid_alive(pid)
     try:
         beat = float(heartbeat or "")
     except ValueError:

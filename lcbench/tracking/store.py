@@ -214,7 +214,8 @@ def _creating_name(path: Path, pid: int) -> Path:
     return path.with_name(f".{path.name}.creating-{pid}")
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this pid runs here (one we may not signal runs too)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -228,7 +229,7 @@ def _remove_stale(path: Path) -> None:
     """The temporary files (and their journals) of creators killed before their rename."""
     for stale in path.parent.glob(f".{path.name}.creating-*"):
         pid = re.match(r".*\.creating-(\d+)", stale.name)
-        if pid and not _pid_alive(int(pid.group(1))):
+        if pid and not pid_alive(int(pid.group(1))):
             stale.unlink(missing_ok=True)
 
 
