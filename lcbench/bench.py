@@ -458,6 +458,7 @@ class BatchedThroughput:
     tensor_bytes: int  # the learner's tensors: parameters, target, Adam, memories
     rss_bytes: int  # this process's resident memory after the call, the learner alive
     peak_rss_bytes: int  # this process's peak so far
+    gemm_gflops: float = float("nan")  # this core's best matrix-product rate, right after
 
     @property
     def decisions_per_cpu_s(self) -> float:
@@ -566,6 +567,7 @@ def batched_training(
     )
     wall = time.perf_counter() - start
     rss, peak = process_memory()
+    gflops = best_gemm_gflops()  # with the run's threads, in the load the run just had
     torch.set_num_threads(previous_threads)
     cpu = watch.cpu["total"]
     parts = {p: watch.cpu[p] for p in BATCHED_PARTS[:-1]}
@@ -584,6 +586,7 @@ def batched_training(
         tensor_bytes=learner_tensor_bytes(trained),
         rss_bytes=rss,
         peak_rss_bytes=peak,
+        gemm_gflops=gflops,
     )
 
 
@@ -591,15 +594,21 @@ def _mb(n: float) -> str:
     return f"{n / 2**20:.1f} MB"
 
 
-def format_batched(results: list[BatchedThroughput], gflops: float) -> list[str]:
+def best_gemm_gflops(repeats: int = 3, seconds: float = 0.1) -> float:
+    """The best of a few short `gemm_gflops` measurements: on a shared core a bound should use
+    the rate the core reaches, not what a neighbour left of it."""
+    return max(gemm_gflops(seconds=seconds) for _ in range(repeats))
+
+
+def format_batched(results: list[BatchedThroughput]) -> list[str]:
     """One block per learner: per K the agent-decisions per CPU-second, the CPU shares by part,
-    one agent's update round against its FLOP bound, and memory; then where batching paid."""
+    one agent's update round against its FLOP bound (at the matrix-product rate measured right
+    after the run), and memory; then where batching paid, part by part."""
     lines = []
     for name in dict.fromkeys(r.learner for r in results):
         runs = [r for r in results if r.learner == name]
         first = runs[0]
         flop = PASSES_PER_UPDATE * forward_flop(first.batch_size, first.network)
-        bound_ms = 1e3 * flop / (1e9 * gflops)
         steps, size = first.updates_per_decision, first.batch_size // first.updates_per_decision
         lines.append(
             f"{name} learner ({first.network} network; per decision {steps} gradient"
@@ -607,8 +616,14 @@ def format_batched(results: list[BatchedThroughput], gflops: float) -> list[str]
             f" {first.batch_size}-transition draw): {first.decisions // first.agents} decisions"
             " per agent after a warm-up lap"
         )
-        base = runs[0]
+        base, previous = runs[0], None
         for r in runs:
+            bound_ms = 1e3 * flop / (1e9 * r.gemm_gflops)
+            rss = f"process RSS {_mb(r.rss_bytes)}, peak {_mb(r.peak_rss_bytes)}"
+            if previous is not None and r.agents > previous.agents:
+                grown = (r.rss_bytes - previous.rss_bytes) / (r.agents - previous.agents)
+                rss += f" ({_mb(grown)} more per agent than K={previous.agents})"
+            previous = r
             shares = ", ".join(f"{p} {100 * r.cpu_parts[p] / r.cpu_s:.0f}%" for p in BATCHED_PARTS)
             gain = r.decisions_per_cpu_s / base.decisions_per_cpu_s
             lines += [
@@ -619,12 +634,12 @@ def format_batched(results: list[BatchedThroughput], gflops: float) -> list[str]
                 f"    CPU shares: {shares}",
                 f"    one agent's update round: {r.update_cpu_ms_per_round():.2f} ms CPU"
                 f" (FLOP bound {bound_ms:.2f} ms: {PASSES_PER_UPDATE} passes x"
-                f" {forward_flop(r.batch_size, r.network) / 1e6:.1f} MFLOP at"
-                f" {gflops:.0f} GFLOP/s; {r.update_cpu_ms_per_round() / bound_ms:.1f}x)",
+                f" {forward_flop(r.batch_size, r.network) / 1e6:.1f} MFLOP at this core's"
+                f" best {r.gemm_gflops:.0f} GFLOP/s right after;"
+                f" {r.update_cpu_ms_per_round() / bound_ms:.1f}x)",
                 f"    memory: learner tensors {_mb(r.tensor_bytes)}"
                 f" ({_mb(r.tensor_bytes / r.agents)} per agent: parameters, target, Adam,"
-                f" memories at full size); process RSS {_mb(r.rss_bytes)},"
-                f" peak {_mb(r.peak_rss_bytes)}",
+                f" memories at full size); {rss}",
             ]
             if not r.all_updated:
                 lines.append("    (some measured decisions had no update: warm-up too short)")

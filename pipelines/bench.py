@@ -66,7 +66,6 @@ def run(c: BenchConfig, out=print) -> None:
     )
     out("\n".join(bench.format_training(training)))
     learners = learner_configs(c)
-    gflops = bench.gemm_gflops()
     out(
         "Batched training (train_dqn: K seeds in one process, one thread; agent-decisions per"
         " CPU-second = total CPU seconds / (K x decisions); CPU time by time.process_time):"
@@ -77,7 +76,7 @@ def run(c: BenchConfig, out=print) -> None:
             bench.batched_training(learners[name], k, decisions, c.seed, name, c.warm_decisions)
             for k in c.batched_agents
         ]
-        out("\n".join(bench.format_batched(runs, gflops)))
+        out("\n".join(bench.format_batched(runs)))
         batched += runs
     peer = bench.sb3_throughput(learners["paper"], c.sb3_decisions, c.seed, c.warm_decisions)
     out("\n".join(bench.format_peer(peer)))

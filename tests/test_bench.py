@@ -90,6 +90,7 @@ def test_memory_grows_linearly_in_k(bench_text):
         assert len(found) == 2, block
         (one, per_one), (two, per_two) = (tuple(map(float, f)) for f in found)
         assert per_one == per_two == one and two == pytest.approx(2 * one, abs=0.11)
+        assert "MB more per agent than K=1)" in text  # the process's RSS, printed (not asserted)
 
 
 def test_learner_tensor_bytes_are_linear_in_k():
