@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass, field
 
 from lcbench.checks import check_fields, choice, fail, number
-from lcbench.env.config import EnvConfig, check_env_config
+from lcbench.env.config import TRAFFIC_CORES, EnvConfig, check_env_config
 from lcbench.errors import ConfigError
 from lcbench.names import METHODS, NETWORKS
 
@@ -75,6 +75,7 @@ class TestConfig:
     video_seconds: float = number(30.0, 0.0, 3600.0, open_low=True, doc="simulated seconds")
     video_fps: int = number(15, 1, 60, doc="frames per simulated second")
     train_run_id: str | None = None  # evaluate this train run instead of the one found by hash
+    traffic_core: str | None = None  # test in this traffic core (a transfer); None: the run's
 
 
 @dataclass
@@ -158,7 +159,28 @@ def validate(cfg: Config) -> Config:
     check_name("experiment_name", cfg.experiment_name)
     check_name("world_name", cfg.world_name)
     check_env_config(cfg.env, "env.")
+    core = cfg.test.traffic_core
+    if core is not None:
+        if core not in TRAFFIC_CORES:
+            fail("test.traffic_core", core, f"expected null or one of {', '.join(TRAFFIC_CORES)}")
+        try:
+            check_env_config(env_under_test(cfg), "env.")
+        except ConfigError as exc:
+            raise ConfigError(f"test.traffic_core={core!r}: {exc}") from None
     return cfg
+
+
+def transfer_core(cfg: Config) -> str | None:
+    """The traffic core of a transfer test (`test.traffic_core` when it is not the one the run
+    trained in), else None: a test in the training core, however it is written."""
+    core = cfg.test.traffic_core
+    return core if core is not None and core != cfg.env.traffic_core else None
+
+
+def env_under_test(cfg: Config) -> EnvConfig:
+    """The env the test stage drives: the run's, with the traffic of `test.traffic_core`."""
+    core = transfer_core(cfg)
+    return cfg.env if core is None else dataclasses.replace(cfg.env, traffic_core=core)
 
 
 def per_seed(cfg: Config) -> list[Config]:
@@ -176,6 +198,8 @@ __all__ = [
     "TestConfig",
     "TrackingConfig",
     "TrainConfig",
+    "env_under_test",
     "per_seed",
+    "transfer_core",
     "validate",
 ]

@@ -33,6 +33,7 @@ TAGS = {
     "experiment": "lcbench.experiment",
     "world": "lcbench.world",
     "train_run_id": "lcbench.train_run_id",
+    "test_core": "lcbench.test_core",  # a transfer test: the traffic core it was tested in
     "env": "lcbench.env",
     "config_hash": "lcbench.config_hash",
 }

@@ -1,9 +1,10 @@
 """A chosen train run's policy in MLflow's model registry, with the metrics of its test run.
 
 Everything is checked before anything is written: the run is a FINISHED train run and has a
-FINISHED test run (the newest one gives the metrics). A run trained before lcbench logged its
-policy as an MLflow Model gets that model first, from its `model/q_network.pt`. A run already
-registered under the name is not registered again.
+FINISHED test run (the newest one in the traffic it trained in gives the metrics, never a
+transfer test in another traffic core, `test.traffic_core`). A run trained before lcbench
+logged its policy as an MLflow Model gets that model first, from its `model/q_network.pt`. A
+run already registered under the name is not registered again.
 """
 
 from __future__ import annotations
@@ -55,14 +56,15 @@ def _train_run(client: MlflowClient, run_id: str):
 
 
 def _test_run(client: MlflowClient, run):
-    """The newest FINISHED test run of the train run."""
+    """The newest FINISHED test run of the train run in the traffic core it trained in."""
     query = tag_filter({TAGS["stage"]: "test", TAGS["train_run_id"]: run.info.run_id})
-    tests = tracking.retry(
-        client.search_runs,
-        [run.info.experiment_id],
-        filter_string=f"{query} and attributes.status = 'FINISHED'",
-        order_by=["attributes.start_time DESC"],
-        max_results=1,
+    found = tracking.search_all(
+        client, [run.info.experiment_id], f"{query} and attributes.status = 'FINISHED'"
+    )
+    tests = sorted(
+        (t for t in found if TAGS["test_core"] not in t.data.tags),
+        key=lambda t: t.info.start_time,
+        reverse=True,
     )
     if not tests:
         raise tracking.TrackingError(

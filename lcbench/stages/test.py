@@ -1,4 +1,9 @@
-"""The test stage: greedy test laps of a trained run, or of a baseline, as one MLflow run."""
+"""The test stage: greedy test laps of a trained run, or of a baseline, as one MLflow run.
+
+`test.traffic_core` tests a policy in another traffic core than the one it trained in (a
+transfer test): the same train run, found by its train config hash, driven in the other
+traffic; the test run is tagged with that core and hashed with it.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +16,7 @@ from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
 from lcbench.agents.evaluate import run_episodes, summarize
-from lcbench.config import Config
+from lcbench.config import Config, env_under_test, transfer_core
 from lcbench.env.laps import episode_seed
 from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT, TEST_SUMMARIES
 from lcbench.process import configure_process
@@ -50,6 +55,14 @@ def evaluate_stage(
     make_policy = policy_factory(cfg, client, train_run_id)
 
     extra = {"train_run_id": train_run_id} if train_run_id else {}
+    if transfer_core(cfg) is not None:
+        extra["test_core"] = transfer_core(cfg)
+        log.info(
+            "testing seed %d in traffic_core=%s (trained in %s)",
+            cfg.seed,
+            transfer_core(cfg),
+            cfg.env.traffic_core,
+        )
     tags = tracking.run_tags(cfg, labels, "test", **extra)
     name = tracking.run_name(labels, "test")
     run = tracking.start_owned_run(client, experiment_id, name, tags, identity)
@@ -58,7 +71,8 @@ def evaluate_stage(
         return StageResult(None, "not_started", reason=run)
     try:
         run.log_config(dataclasses.asdict(cfg))
-        records = run_episodes(cfg.env, make_policy, cfg.seed, cfg.test.episodes, progress)
+        env = env_under_test(cfg)
+        records = run_episodes(env, make_policy, cfg.seed, cfg.test.episodes, progress)
         run.check_lease()  # taken over meanwhile: its new owner logs the episodes
         run.log_episodes(records, "test", EPISODE_METRICS["test"])
         summary = summarize(records)
@@ -80,7 +94,7 @@ def log_test_lap(cfg: Config, run: tracking.Run, make_policy: PolicyFactory) -> 
         path = record_episode(
             make_policy,
             Path(tmp) / Path(TEST_LAP_ARTIFACT).name,
-            config=cfg.env.as_dict(),
+            config=env_under_test(cfg).as_dict(),
             seed=episode_seed(cfg.seed, "test", 0),
             max_seconds=cfg.test.video_seconds,
             fps=cfg.test.video_fps,

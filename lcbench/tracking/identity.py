@@ -9,7 +9,7 @@ import subprocess
 from importlib import metadata
 
 from lcbench import semantics
-from lcbench.config import Config
+from lcbench.config import Config, transfer_core
 from lcbench.names import (
     GIT_COMMIT_TAG,
     GIT_DIRTY_TAG,
@@ -70,13 +70,17 @@ def semantics_of(cfg: Config) -> dict[str, int]:
 
 def config_hash(cfg: Config, stage: str = "train") -> str:
     """Hash of what determines a run's results: the config's computing keys and the semantics
-    versions of the code; the test stage also hashes the `test` keys."""
+    versions of the code; the test stage also hashes the `test` keys (`traffic_core` only for a
+    transfer test: a test in the training core hashes as before the key existed)."""
     values = as_dict(cfg)
     test = values["test"]
     for key in NOT_HASHED:
         _drop(values, key)
     if stage == "test":
         values["test"] = {k: v for k, v in test.items() if k not in TEST_NOT_HASHED}
+        values["test"].pop("traffic_core", None)
+        if transfer_core(cfg) is not None:
+            values["test"]["traffic_core"] = transfer_core(cfg)
     if values.get("device", "cpu") == "cpu":  # the default: hashed as before the key existed
         values.pop("device", None)
     values["semantics"] = semantics_of(cfg)
