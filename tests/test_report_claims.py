@@ -6,13 +6,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from lcbench.report import claims
 from lcbench.report.build import GifConfig, ReportConfig, build_report
-from lcbench.report.data import current_semantics, load_runs
+from lcbench.report.data import RunData, current_semantics, load_runs
 from lcbench.report.tables import BootstrapConfig
 
 SEEDS = (0, 1, 2, 3)
@@ -275,3 +276,30 @@ def test_the_report_writes_the_new_sections(store, tmp_path):
         assert result.files[key].exists(), key
     page = (result.out_dir / "index.html").read_text()
     assert "Claims matrix" in page and "One assumption at a time" in page and "Calibration" in page
+
+
+def test_the_baselines_in_a_world_change_no_claim_and_no_row(data):
+    """The claims sweep tests keep_lane and mobil in every world too: the claims matrix and the
+    one-at-a-time table read only their own methods' runs."""
+    worlds = ["default", "hostile"]
+    before = claims.claims_matrix(data, worlds, EXPERIMENTS, BOOT)
+    table = claims.world_table(data, worlds, EXPERIMENTS, BOOT)
+    runs, eps = [data.runs], [data.episodes]
+    for world in worlds:
+        for method in ("keep_lane", "mobil"):
+            for s in SEEDS:
+                rid = f"{world}-{method}-{s}"
+                run = data.runs[data.runs["stage"] == "test"].iloc[[0]].copy()
+                run[["run_id", "world", "method", "seed", "experiment"]] = [
+                    rid,
+                    world,
+                    method,
+                    s,
+                    "claims",
+                ]
+                runs.append(run)
+                absurd = pd.DataFrame(episodes(1.0, 999.0, 10)).assign(run_id=rid)
+                eps.append(absurd.assign(step=range(N)))
+    more = RunData(pd.concat(runs, ignore_index=True), pd.concat(eps, ignore_index=True), "x")
+    pd.testing.assert_frame_equal(claims.claims_matrix(more, worlds, EXPERIMENTS, BOOT), before)
+    pd.testing.assert_frame_equal(claims.world_table(more, worlds, EXPERIMENTS, BOOT), table)
