@@ -18,6 +18,8 @@ METHOD_LABELS = {
     "keep_lane": "Keep lane",
     "mobil": "MOBIL",
 }
+# The traffic cores (lcbench.env.config.TRAFFIC_CORES) as the report names their traffic.
+CORE_LABELS = {"fast": "highway-env", "highway_env": "highway-env", "sumo": "SUMO"}
 REWARDS = tuple(REWARD_VARIANTS)
 NETWORKS = ("paper", "keras_as_run")  # the Q-network as the report has it, as Keras built it
 STAGES = ("train", "test")

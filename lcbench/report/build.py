@@ -52,6 +52,12 @@ from lcbench.report.tables import (
     to_latex,
     to_markdown,
 )
+from lcbench.report.transfer import (
+    Direction,
+    direction_label,
+    transfer_display,
+    transfer_table,
+)
 from lcbench.tracking import retry
 from lcbench.tracking.store import describe_store
 
@@ -115,6 +121,11 @@ class ReportConfig:
         ]
     )
     calibration_experiment: str = "calibration"
+    # Transfer between simulators: '<training world>:<test core>' pairs, found in these
+    # experiments (each paired with the same train run's test in its own traffic, there or in
+    # claims_experiments).
+    transfer_experiments: list[str] = field(default_factory=lambda: ["transfer"])
+    transfer_directions: list[str] = field(default_factory=lambda: ["default:sumo", "sumo:fast"])
     bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
     gif: GifConfig = field(default_factory=GifConfig)
     log_to_mlflow: bool = True
@@ -150,10 +161,13 @@ def check_report_config(cfg: ReportConfig) -> None:
         "claims_worlds": cfg.claims_worlds,
         "one_at_a_time_worlds": cfg.one_at_a_time_worlds,
         "calibration_experiment": [cfg.calibration_experiment],
+        "transfer_experiments": cfg.transfer_experiments,
     }
     for key, values in names.items():  # they name MLflow experiments, runs and folders
         for value in values:
             check_name(key, value)
+    for direction in cfg.transfer_directions:
+        Direction.parse(direction)
     check_out_dir(cfg.out_dir)
 
 
@@ -195,6 +209,7 @@ class ReportResult:
     matrix: pd.DataFrame
     worlds: pd.DataFrame
     calibration: pd.DataFrame
+    transfer: pd.DataFrame | None = None  # per direction and method (report.transfer)
     robust: pd.DataFrame | None = None  # IQM per method and metric (tables.robust_table)
     improvement: pd.DataFrame | None = None  # P(rule-based DQN better than DQN) per metric
 
@@ -214,9 +229,12 @@ FILES = {
     "worlds_csv": "one_at_a_time.csv",
     "calibration_md": "calibration.md",
     "calibration_csv": "calibration.csv",
+    "transfer_md": "transfer.md",
+    "transfer_csv": "transfer.csv",
     "claims_png": "figures/claims_matrix.png",
     "worlds_png": "figures/one_at_a_time.png",
     "calibration_png": "figures/calibration.png",
+    "transfer_png": "figures/transfer.png",
     "lane_changes_png": "figures/lane_changes_train_test.png",
     "training_png": "figures/training_curves.png",
     "ablation_png": "figures/reward_ablation.png",
@@ -369,6 +387,31 @@ def _worlds_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+TRANSFER_INTRO = (
+    "Policies trained in one traffic model and tested (greedy, the same test-lap seeds) in the "
+    "other: rows give the simulator a policy trained in and the one it is tested in. Each cell: "
+    "the mean over seeds [{pct} bootstrap interval over seeds] in the traffic it trained in → in "
+    "the other traffic; Δ: other minus own, paired by seed (the same train run tested in both), "
+    "[{pct} interval]. Only seeds tested in both count."
+)
+
+
+def _transfer_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
+    header, rows = transfer_display(table)
+    intro = TRANSFER_INTRO.format(pct=f"{cfg.bootstrap.confidence:.0%}")
+    lines = ["# Transfer between simulators", "", intro, ""]
+    where = ", ".join(cfg.transfer_experiments)
+    lines.append(
+        f"Source: FINISHED transfer test runs (tag `lcbench.test_core`) in {where}, and the "
+        f"tests of the same train runs in their own traffic in {where} or "
+        f"{', '.join(cfg.claims_experiments)}."
+    )
+    lines += ["", to_markdown(header, rows)]
+    if not len(table) or not (table["n_seeds"] > 0).any():
+        lines.append(f"No FINISHED transfer test runs in {where} yet: every row is 'no runs'.")
+    return "\n".join(lines) + "\n"
+
+
 def _calibration_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
     header, rows = calibration_display(table)
     lines = [
@@ -468,6 +511,15 @@ def _html(
     header, rows = world_display(extra["worlds"])
     s.table(header, rows, text_cols=(0, 1))
     s.image(files["worlds_png"], "Each option alone: difference to the default world")
+    sections.append(s)
+    s = Section("Transfer between simulators")
+    s.text(TRANSFER_INTRO.format(pct=pct))
+    header, rows = transfer_display(extra["transfer"])
+    s.table(header, rows, text_cols=tuple(range(len(header))))
+    if not len(extra["transfer"]) or not (extra["transfer"]["n_seeds"] > 0).any():
+        where = ", ".join(cfg.transfer_experiments)
+        s.text(f"No FINISHED transfer test runs in {where} yet.", "warn")
+    s.image(files["transfer_png"], "Test metrics in the training traffic and in the other")
     sections.append(s)
     s = Section("Calibration")
     s.text(
@@ -615,7 +667,17 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
     files["calibration_md"].write_text(_calibration_markdown(cfg, calibration))
     calibration.to_csv(files["calibration_csv"], index=False)
     figures.calibration(calibration, files["calibration_png"])
+    directions = [Direction.parse(d) for d in cfg.transfer_directions]
+    transfer = transfer_table(
+        data, directions, cfg.claims_experiments, cfg.transfer_experiments, boot
+    )
+    files["transfer_md"].write_text(_transfer_markdown(cfg, transfer))
+    transfer.to_csv(files["transfer_csv"], index=False)
+    figures.transfer(
+        transfer, files["transfer_png"], METRICS, direction_label, confidence=boot.confidence
+    )
     extra = {"matrix": matrix, "worlds": worlds, "calibration": calibration}
+    extra["transfer"] = transfer
     extra |= {"robust": robust, "improvement": poi}
 
     figures.lane_changes_train_test(

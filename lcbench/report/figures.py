@@ -463,3 +463,54 @@ def calibration(table: pd.DataFrame, path: Path, methods=("keep_lane", "rules_on
     fig.suptitle("Calibration: what the baselines reach in each traffic setting", fontsize=11)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def transfer(table: pd.DataFrame, path: Path, metrics, labels, confidence: float = 0.95) -> Path:
+    """Per metric, each (direction, method): its test mean in the traffic it trained in (circle)
+    and in the other traffic (square), each with its bootstrap interval over the paired seeds;
+    `labels` names a row of the table by its direction."""
+    rows = table.to_dict("records") if len(table) else []
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(4.2 * len(metrics), 1.6 + 0.45 * max(len(rows), 1)), sharey=True
+    )
+    axes = np.atleast_1d(axes)
+    y = np.arange(len(rows))
+    for ax, m in zip(axes, metrics, strict=True):
+        for i, row in enumerate(rows):
+            color = _color(row["method"])
+            points = []
+            for side, marker, fill in (("home", "o", "white"), ("away", "s", color)):
+                key = f"{m.key}_{side}"
+                est, lo, hi = (row.get(k, np.nan) for k in (key, f"{key}_lo", f"{key}_hi"))
+                points.append(est)
+                ax.errorbar(
+                    [est],
+                    [i],
+                    xerr=np.nan_to_num([[est - lo], [hi - est]]),
+                    fmt=marker,
+                    color=color,
+                    mfc=fill,
+                    capsize=3,
+                )
+            ax.plot(points, [i, i], color=color, lw=1, alpha=0.6)
+        ax.set_title(m.label, fontsize=10)
+    axes[0].set_yticks(
+        y, [f"{METHOD_LABELS.get(r['method'], r['method'])}, {labels(r)}" for r in rows]
+    )
+    axes[0].invert_yaxis()
+    if rows and any(r["n_seeds"] for r in rows):
+        own = {"marker": "o", "mfc": "white", "label": "own traffic"}
+        handles = [
+            plt.Line2D([], [], color="#333333", ls="", **style)
+            for style in (own, {"marker": "s", "label": "other traffic"})
+        ]
+        axes[-1].legend(handles=handles, fontsize=8, loc="lower right")
+    else:
+        _no_data(axes[0], "no FINISHED transfer test runs")
+    fig.suptitle(
+        "Transfer between simulators: test metrics in the traffic a policy trained in and in "
+        f"the other (mean over seeds, bar: {confidence:.0%} bootstrap interval)",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    return _save(fig, path)
