@@ -62,6 +62,6 @@ def test_the_page_shows_the_versions_the_runs_recorded(tmp_path):
     )
     page = (build_report(cfg).out_dir / "index.html").read_text()
     assert "Package versions" in page
-    assert f"<td class=\"text\">torch</td><td class=\"text\">{torch}</td><td>2</td>" in page
+    assert f'<td class="text">torch</td><td class="text">{torch}</td><td>2</td>' in page
     assert "from MLflow at an SQLite file mlflow.db outside the project" in page
     assert str(tmp_path) not in page
