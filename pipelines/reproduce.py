@@ -21,6 +21,7 @@ from omegaconf import OmegaConf
 from lcbench.names import LEARNING_METHODS
 from lcbench.report.build import ReportConfig
 from pipelines._common import CONF_DIR, BadInput, compose_config, precheck
+from pipelines.archive import archive_dir
 from pipelines.schema import ReproduceConfig
 
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
@@ -46,6 +47,11 @@ def check(cfg: ReproduceConfig) -> None:
 def report_config(overrides: list[str]) -> ReportConfig:
     """The report stage's config as Hydra composes it from conf/report.yaml and `overrides`."""
     return OmegaConf.to_object(compose_config("report", overrides))
+
+
+def archived(overrides: list[str]) -> Path:
+    """The folder of committed results the import stage reads (absent before any is made)."""
+    return archive_dir(OmegaConf.to_object(compose_config("archive", overrides)))
 
 
 def typed(cfg) -> ReproduceConfig:
@@ -99,7 +105,9 @@ def _hydra_main(raw) -> None:
     timings: dict[str, dict] = {}
     failed = []
     total_start = time.perf_counter()
-    if cfg.import_archive:
+    if cfg.import_archive and not archived(cfg.archive_overrides).is_dir():
+        print(f"\n=== import results: none yet ({archived(cfg.archive_overrides)} is absent)")
+    elif cfg.import_archive:
         command = [sys.executable, "-m", "pipelines.archive", "action=import"]
         code, seconds = run_stage("import results", command + list(cfg.archive_overrides))
         timings["import"] = {"exit": code, "wall_s": round(seconds, 1)}

@@ -43,17 +43,29 @@ def _rows(path):
 def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("claims")
     uri = f"sqlite:///{root / 'mlflow.db'}"
-    for experiment in ("smoke_calibration", "smoke_claims"):
-        _run(
-            [
-                "pipelines.train",
-                "--multirun",
-                f"experiment={experiment}",
-                "hydra.launcher.n_jobs=2",
-                f"hydra.sweep.dir={root / experiment}",
-            ],
-            uri,
-        )
+    # the calibration sweep through make reproduce's command, before any result is archived
+    proc = _run(
+        [
+            "pipelines.reproduce",
+            "experiments=[smoke_calibration]",
+            "jobs=2",
+            "report=false",
+            f'archive_overrides=["dir={root / "runs"}"]',
+            f"timing_file={root / 'timing.json'}",
+        ],
+        uri,
+    )
+    assert f"import results: none yet ({root / 'runs'} is absent)" in proc.stdout
+    _run(
+        [
+            "pipelines.train",
+            "--multirun",
+            "experiment=smoke_claims",
+            "hydra.launcher.n_jobs=2",
+            f"hydra.sweep.dir={root / 'smoke_claims'}",
+        ],
+        uri,
+    )
     out = root / "report"
     _run(
         [
