@@ -11,9 +11,10 @@ export MPLBACKEND := Agg
 
 .PHONY: help setup test test-fast lint format bench smoke reproduce ablation report results ui server clean mutate
 SMOKE := outputs/smoke
-# the smoke sweeps' claims, one-at-a-time and calibration sections (their worlds, at toy scale;
-# the default world's runs are the smoke experiment's, found again by smoke_claims)
-SMOKE_REPORT := "claims_experiments=[smoke,smoke_claims]","claims_worlds=[default,no_yield,struck_stay,original_code]","one_at_a_time_worlds=[default,no_yield,struck_stay]","calibration_experiment=smoke_calibration"
+# the smoke sweeps' claims, one-at-a-time, calibration and transfer sections (their worlds, at
+# toy scale; the default world's runs are the smoke experiment's, found again by smoke_claims and
+# smoke_transfer)
+SMOKE_REPORT := "claims_experiments=[smoke,smoke_claims]","claims_worlds=[default,no_yield,struck_stay,original_code,sumo]","one_at_a_time_worlds=[default,no_yield,struck_stay]","calibration_experiment=smoke_calibration","transfer_experiments=[smoke_transfer]"
 PORT ?= 5000
 MODEL ?= models:/lcbench-rule-dqn/latest
 MUTATE_JOBS ?= 2
@@ -83,7 +84,7 @@ hpo: setup  ## Optuna search of DQN's and rule-based DQN's lr, gamma, target cop
 smoke: setup  ## the same pipeline at toy scale into a fresh store under outputs/smoke (a few minutes)
 	rm -rf $(SMOKE)
 	MLFLOW_TRACKING_URI=sqlite:///$(CURDIR)/$(SMOKE)/mlflow.db $(PY) -m pipelines.reproduce \
-	  experiments=[smoke,smoke_calibration,smoke_claims] import_archive=false \
+	  experiments=[smoke,smoke_calibration,smoke_claims,smoke_transfer] import_archive=false \
 	  'report_overrides=["experiment_name=smoke","out_dir=$(SMOKE)/report",$(SMOKE_REPORT)]'
 
 results: setup  ## export the store's finished runs to results/runs (commit them: make reproduce imports them)

@@ -10,6 +10,7 @@ defaults:
   - agent: dqn_paper
   - method: dqn
   - world: default          # a named set of env/agent options (conf/world/), after env and agent
+  - transfer: null          # transfer=to_sumo|from_sumo: trained in one world, tested in another core
   - _self_
   - sweep: grouped          # hydra/sweeper=lcbench; an experiment may choose sweep=optuna
   - experiment: null        # experiment=paper_table|reward_ablation|smoke (sweeps, --multirun)

@@ -22,13 +22,15 @@ from lcbench.tracking.archive import ArchiveConfig
 class ReproduceConfig:
     """`python -m pipelines.reproduce`: which sweeps, how many jobs, then the report."""
 
-    # in this order: the paper's table first (its runs are the default world of the claims)
+    # in this order: the paper's table first (its runs are the default world of the claims),
+    # transfer after claims (its train runs are the paper table's and the claims' sumo world's)
     experiments: list[str] = field(
         default_factory=lambda: [
             "paper_table",
             "calibration",
             "one_at_a_time",
             "claims",
+            "transfer",
             "reward_ablation",
             "claims_code",
         ]

@@ -90,6 +90,8 @@ def test_experiments_compose_with_their_sweeps():
         "one_at_a_time",
         "smoke_claims",
         "smoke_calibration",
+        "transfer",
+        "smoke_transfer",
     ):
         with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
             cfg = compose("config", overrides=[f"experiment={name}"], return_hydra_config=True)

@@ -82,12 +82,13 @@ def test_the_transfer_experiment_finds_the_paper_table_and_claims_train_runs():
         paper = hashes("experiment=paper_table", f"method={method}", "seed=4")
         claims = hashes("experiment=claims", "world=sumo", f"method={method}", "seed=4")
         point = ("experiment=transfer", f"method={method}", "seed=4")
-        assert hashes(*point, "test.traffic_core=fast") == paper  # its own test: skipped
-        to_sumo = hashes(*point, "test.traffic_core=sumo")
+        to_sumo = hashes(*point, "transfer=to_sumo")
         assert to_sumo[0] == paper[0] and to_sumo[1] != paper[1]
-        assert hashes(*point, "world=sumo", "test.traffic_core=sumo") == claims
-        from_sumo = hashes(*point, "world=sumo", "test.traffic_core=fast")
+        from_sumo = hashes(*point, "transfer=from_sumo")
         assert from_sumo[0] == claims[0] and from_sumo[1] not in (claims[1], to_sumo[1])
+        # the test in the training core, written out, is those sweeps' own test run
+        assert hashes(*point, "transfer=to_sumo", "test.traffic_core=fast") == paper
+        assert hashes(*point, "transfer=from_sumo", "test.traffic_core=null") == claims
 
 
 def test_a_core_the_world_cannot_run_is_refused_in_one_line():

@@ -1,7 +1,7 @@
 # @package _global_
 # The transfer sweep at toy scale (CI): the smoke_claims keys (300 m laps, 2 training and 2 test
-# laps, the smoke learner), so its default world's train runs are smoke_claims' (and smoke's),
-# trained in the default and the sumo world and tested in both cores, 2 seeds.
+# laps, the smoke learner), so its train runs and their tests in their own traffic are
+# smoke_claims' (the default world's are smoke's), 2 seeds.
 #   python -m pipelines.train --multirun experiment=smoke_transfer
 experiment_name: smoke_transfer
 env:
@@ -19,7 +19,6 @@ progress: false
 hydra:
   sweeper:
     params:
-      world: default,sumo
-      test.traffic_core: fast,sumo
+      transfer: to_sumo,from_sumo
       method: dqn,rule_dqn
       seed: 0,1
