@@ -51,11 +51,7 @@ test: setup  ## run every test, the slow end-to-end smoke included
 test-fast: setup  ## unit tests only
 	$(PY) -m pytest -q -m "not slow"
 
-$(BIN)/mutmut: pyproject.toml | setup
-	$(PY) -m pip install --quiet -e ".[dev,mutate]"
-	@touch $@
-
-mutate: $(BIN)/mutmut  ## mutation testing of the rule modules, then the survivors (hours; docs/testing.md)
+mutate: setup  ## mutation testing of the rule modules, then the survivors (hours; docs/testing.md)
 	set -f; $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTANTS)
 	@echo "=== mutants not killed (mutmut show <name> for the diff):"
 	@$(BIN)/mutmut results | { grep -v ': not checked$$' || echo "    none"; }
@@ -71,7 +67,7 @@ format: setup  ## apply ruff's fixes and formatting
 bench: setup  ## environment (and training) throughput on this machine
 	$(PY) -m pipelines.bench
 
-reproduce: setup  ## the paper's table and the reward ablation, every seed, then the report (reports/)
+reproduce: setup  ## import results/runs, every experiment (paper table, calibration, claims, ...), then the report (reports/)
 	$(PY) -m pipelines.reproduce
 
 ablation: setup  ## only the reward-function ablation sweep, then the report
