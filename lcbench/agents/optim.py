@@ -4,11 +4,47 @@
 yet (or that has finished) must not move at all, so the step takes a mask. The arithmetic is
 Adam's (Kingma and Ba; PyTorch's defaults: betas 0.9 and 0.999, eps 1e-8, no weight decay),
 elementwise, so an agent's parameters do not depend on the others'.
+
+The step is the same sequence of torch operations on every element whichever way it runs (all
+agents in place, a subset on gathered copies, or all agents piece by piece: `_step_in_pieces`);
+tests/test_agents_learner.py checks each against the plain one-call step, bit for bit.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
+
+# sqrt(v) is torch.sqrt, which on CPU is MKL's vsSqrt: not correctly rounded (it differs from
+# IEEE sqrt on ~0.6% of float32 inputs), so no other sqrt may replace it, and ~13x slower on
+# zeros and denormals than on normal numbers; a second moment that never saw a non-zero
+# gradient (over half of the Keras network's head.0: the inputs a ReLU zeroed) is zero. Every
+# v <= SQRT_FLOOR gives sqrt(v) <= 2^-60 and sqrt(v) / c2 <= 2^-60 / sqrt(0.001) < 3e-17 (c2,
+# sqrt(1 - beta2^t), is smallest at the first step), far below half a unit in the last place of
+# eps = 1e-8 in float32 (4.4e-16): the denominator is eps whether v or SQRT_FLOOR goes into
+# the sqrt. So v goes in raised to SQRT_FLOOR, a normal number, bit for bit the same result
+# (checked for every float32 v <= SQRT_FLOOR at several steps in tests/test_agents_learner.py).
+# `_floor_is_exact` checks that margin for other eps and beta2; where it fails, the plain sqrt.
+SQRT_FLOOR = 2.0**-120
+
+# Elements per piece of `_step_in_pieces`: a piece's gradient, moments, parameters and scratch
+# (5 x 256 kB) stay in a core's 2 MB L2 cache through the step's ten operations. A multiple of
+# every CPU vector loop's stride (2 x 16 floats with AVX-512), which the bitwise argument needs.
+PIECE = 1 << 16
+# Pieces pay where the state does not fit in that cache, from 2 MB per tensor (the Keras
+# network's 1.94M parameters at any K; the paper network's 81k from K = 7). Below it the ten
+# more operations per piece cost more than they save (+90 us a step for the paper's at K = 1).
+PIECES_FROM = 1 << 19
+
+
+def _floor_is_exact(beta2: float, eps: float) -> bool:
+    """sqrt(SQRT_FLOOR) / c2 at the first step (with a factor 1.001 for sqrt's and the
+    division's rounding) below a quarter of eps's unit in the last place: adding it to eps
+    gives eps."""
+    if not (0.0 < beta2 < 1.0 and eps > 0.0):
+        return False
+    return 2.0**-60 * 1.001 / math.sqrt(1.0 - beta2) < eps * 2.0**-26
 
 
 class StackedAdam:
@@ -24,12 +60,21 @@ class StackedAdam:
         self.exp_avg = torch.zeros_like(params)
         self.exp_avg_sq = torch.zeros_like(params)
         self.steps = torch.zeros(params.shape[0], 1, dtype=torch.float64, device=params.device)
+        self._floor = _floor_is_exact(self.beta2, eps)
+        self._scratch: torch.Tensor | None = None  # the denominator, then the update
+        self._pieces: list | None = None  # _step_in_pieces' plan
+        self._large = (  # a state worth stepping in pieces, on CPU
+            params.numel() >= PIECES_FROM and params.device.type == "cpu" and params.is_contiguous()
+        )
 
     @torch.no_grad()
     def step(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
         """One Adam step for the agents where `mask` (K,) is True; the others are untouched."""
         if bool(mask.all()):
-            self._step(slice(None), grad)
+            if self._in_pieces(grad):
+                self._step_in_pieces(grad)
+            else:
+                self._step(slice(None), grad)
         elif bool(mask.any()):
             self._step(mask.nonzero().flatten(), grad)
 
@@ -42,16 +87,84 @@ class StackedAdam:
         steps = self.steps[rows]
         m = self.exp_avg[rows].lerp_(g, 1 - self.beta1)
         v = self.exp_avg_sq[rows].mul_(self.beta2).addcmul_(g, g, value=1 - self.beta2)
-        step_size = (self.lr / (1 - self.beta1**steps)).to(g.dtype)
-        correction2_sqrt = (1 - self.beta2**steps).sqrt().to(g.dtype)
-        denom = v.sqrt().div_(correction2_sqrt).add_(self.eps)
-        update = torch.div(m, denom).mul_(step_size)
+        step_size, correction2_sqrt = self._corrections(steps, g.dtype)
+        denom = self._sqrt(v, torch.empty_like(v)).div_(correction2_sqrt).add_(self.eps)
+        update = torch.div(m, denom, out=denom).mul_(step_size)
         if everyone:  # m and v are the state itself
             self.params.sub_(update)
             return
         self.params[rows] = self.params[rows] - update
         self.exp_avg[rows] = m
         self.exp_avg_sq[rows] = v
+
+    def _step_in_pieces(self, grad: torch.Tensor) -> None:
+        """`_step` for every agent: the same operations, on consecutive PIECE-element pieces of
+        the flat (K x P) state in turn, so that a piece stays in the core's cache from the
+        first operation to the last instead of every operation streaming the whole state
+        through memory (the Keras network's is 4 x 7.7 MB per agent).
+
+        Each element gets the bits it gets in `_step`: every operation is elementwise, and
+        torch's CPU loops, which take 2 x (vector width) elements at a time and finish a call's
+        last (n mod that) elements with scalar code (which could round differently: lerp's
+        vector code is a fused multiply-add), see the same split, since pieces start at
+        multiples of PIECE and the last ends where the state does. Division by and
+        multiplication with an agent's correction (one IEEE operation, vector or not) go per
+        agent's part of a piece. Only on one CPU thread: with more, torch splits a call
+        between threads at its own points."""
+        self.steps += 1
+        step_size, correction2_sqrt = self._corrections(self.steps, grad.dtype)
+        p, m, v = self.params.view(-1), self.exp_avg.view(-1), self.exp_avg_sq.view(-1)
+        g = grad.view(-1)
+        weight1, weight2 = 1 - self.beta1, 1 - self.beta2
+        for start, stop, parts in self._plan():
+            gp, mp, vp = g[start:stop], m[start:stop], v[start:stop]
+            mp.lerp_(gp, weight1)
+            vp.mul_(self.beta2).addcmul_(gp, gp, value=weight2)
+            denom = self._sqrt(vp, self._scratch[: stop - start])
+            for agent, lo, hi in parts:
+                denom[lo:hi].div_(correction2_sqrt[agent])
+            denom.add_(self.eps)
+            update = torch.div(mp, denom, out=denom)
+            for agent, lo, hi in parts:
+                update[lo:hi].mul_(step_size[agent])
+            p[start:stop].sub_(update)
+
+    def _in_pieces(self, grad: torch.Tensor) -> bool:
+        return (
+            self._large
+            and torch.get_num_threads() == 1
+            and grad.is_contiguous()
+            and grad.shape == self.params.shape
+        )
+
+    def _plan(self) -> list[tuple[int, int, list[tuple[int, int, int]]]]:
+        """(start, stop, [(agent, lo, hi) relative to start]) of every piece of the state."""
+        if self._pieces is None:
+            agents, size = self.params.shape
+            self._pieces = []
+            for start in range(0, agents * size, PIECE):
+                stop = min(start + PIECE, agents * size)
+                parts = [
+                    (a, max(start, a * size) - start, min(stop, (a + 1) * size) - start)
+                    for a in range(start // size, (stop - 1) // size + 1)
+                ]
+                self._pieces.append((start, stop, parts))
+            self._scratch = torch.empty(PIECE, dtype=self.params.dtype)
+        return self._pieces
+
+    def _corrections(self, steps: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """Adam's step size and the square root of its second bias correction, (K, 1): in
+        float64 from the step counts, then cast to the parameters' dtype."""
+        step_size = (self.lr / (1 - self.beta1**steps)).to(dtype)
+        correction2_sqrt = (1 - self.beta2**steps).sqrt().to(dtype)
+        return step_size, correction2_sqrt
+
+    def _sqrt(self, v: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """sqrt(v) into `out`, v raised to SQRT_FLOOR first where that gives the same
+        denominator (see SQRT_FLOOR)."""
+        if self._floor:
+            return torch.clamp(v, min=SQRT_FLOOR, out=out).sqrt_()
+        return torch.sqrt(v, out=out)
 
     def state_dict(self, agent: int) -> dict:
         return {
