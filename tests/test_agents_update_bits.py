@@ -4,9 +4,11 @@ The published code's learner (agent=original_code: the Keras network, 16 steps o
 transition per decision) spends its time streaming its 1.94M parameters, their gradients and
 Adam's moments; its update was made cheaper without changing a bit of what it computes (the
 reference runs are keyed by lcbench.semantics.LEARNER, which did not move). Each shortcut is
-checked here against the code as it was (commit 24d3604), kept below as the reference: Adam's
-sqrt of a raised second moment, Adam piece by piece, and whole learners of both networks with
-both update shapes: losses, actions, weights, target weights, Adam's moments and step counts.
+checked here against the code as it was (commit 24d3604), kept below as the reference: the
+one-row linear layer and its weight gradient written into the flat gradient buffer
+(`_RowLinear`), the flat gradient, Adam's sqrt of a raised second moment, Adam piece by piece,
+and whole learners of both networks with both update shapes: losses, actions, weights, target
+weights, Adam's moments and step counts.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ def one_thread():
 
 
 # ---------------------------------------------------------------- the code before, as reference
-def reference_linear(x, weight, bias):
+def reference_linear(x, weight, bias, into=None):
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
 
@@ -84,6 +86,10 @@ def bits(t: torch.Tensor) -> torch.Tensor:
 def assert_bitwise(a: torch.Tensor, b: torch.Tensor) -> None:
     assert a.shape == b.shape and a.dtype == b.dtype
     assert torch.equal(bits(a), bits(b)), f"{int((bits(a) != bits(b)).sum())} elements differ"
+
+
+def assert_bitwise_but_zeros_sign(a: torch.Tensor, b: torch.Tensor) -> None:
+    assert_bitwise(torch.where(a == 0, 0.0, a), torch.where(b == 0, 0.0, b))
 
 
 # ----------------------------------------------------------------------------- whole learners
@@ -156,6 +162,95 @@ def test_a_learner_computes_what_the_code_before_computed(
     assert now["losses"] == before["losses"] and now["act"] == before["act"]
     for key in ("online", "target", "exp_avg", "exp_avg_sq", "steps"):
         assert_bitwise(now[key], before[key])
+
+
+# ------------------------------------------------------------------------- the one-row layer
+@pytest.mark.parametrize("into", [False, True])
+@pytest.mark.parametrize("k", [1, 2, 3, 5, 6])
+@pytest.mark.parametrize(("features", "out"), [(7506, 256), (256, 64), (64, 3), (123, 256)])
+def test_the_one_row_layer_is_autograds_baddbmm_bit_for_bit(k, features, out, into):
+    """Forward and all three gradients of `_RowLinear` against autograd's baddbmm, with the
+    ReLU'd inputs (many +0) and signed upstream gradients (with zeros) of the real network;
+    the weight's gradient into a new tensor or into a view of a wider (K, P) buffer."""
+    g = torch.Generator().manual_seed(k * features + out)
+    buffer = torch.full((k, out * features + 1000), float("nan"))
+    view = buffer[:, 500 : 500 + out * features].view(k, out, features) if into else None
+    for _ in range(3):
+        x = torch.relu(torch.randn(k, 1, features, generator=g)).requires_grad_()
+        weight = torch.randn(k, out, features, generator=g).requires_grad_()
+        bias = torch.randn(k, out, generator=g).requires_grad_()
+        upstream = torch.randn(k, 1, out, generator=g)
+        upstream[torch.rand(k, 1, out, generator=g) < 0.3] = 0.0
+        expected = reference_linear(x, weight, bias)
+        with torch.enable_grad():
+            got = network._linear(x, weight, bias, view)
+        assert_bitwise(got, expected)
+        grads = torch.autograd.grad(got, (x, weight, bias), upstream)
+        plain = torch.autograd.grad(expected, (x, weight, bias), upstream)
+        for i, (a, b) in enumerate(zip(grads, plain, strict=True)):
+            if into and i == 1:
+                # Into a strided buffer MKL keeps a product's -0 where it wrote +0 before
+                # (for K > 1); Adam's state cannot see a zero's sign (tested below)
+                assert_bitwise_but_zeros_sign(a, b)
+            else:
+                assert_bitwise(a, b)
+        if into:
+            assert network._same(grads[1], view)
+        assert bool(buffer[:, :500].isnan().all() and buffer[:, -500:].isnan().all())
+
+
+def test_only_one_row_with_gradients_takes_the_one_row_layer(monkeypatch):
+    calls = []
+    monkeypatch.setattr(network._RowLinear, "apply", lambda *a: calls.append(1) or 0)
+    x, w, b = torch.rand(2, 1, 5), torch.rand(2, 4, 5), torch.rand(2, 4)
+    network._linear(x, w, b)
+    assert calls == [1]
+    with torch.no_grad():
+        assert_bitwise(network._linear(x, w, b), reference_linear(x, w, b))
+    rows = x.expand(2, 3, 5)
+    assert_bitwise(network._linear(rows, w, b), reference_linear(rows, w, b))
+    assert calls == [1]
+
+
+def test_the_flat_gradient_is_the_concatenation_of_the_gradients():
+    """Weight gradients transposed as autograd's come (head.0's large enough for the blocked
+    copy), or contiguous, or already in the buffer as `_RowLinear` writes them."""
+    g = torch.Generator().manual_seed(0)
+    nets = [network.LaneChangeQNet("keras_as_run") for _ in range(3)]
+    stacked = network.StackedQNet.from_nets(nets)
+    views = stacked._grad_views()
+    for in_buffer in (set(), {8}, {6, 8, 10}):
+        grads = []
+        for i, (_, shape) in enumerate(network.layout("keras_as_run")):
+            if i in in_buffer:
+                grads.append(views[i].copy_(torch.randn(3, *shape, generator=g)))
+            elif len(shape) == 2:  # as a weight's gradient comes out of bmm: transposed
+                grads.append(torch.randn(3, shape[1], shape[0], generator=g).transpose(1, 2))
+            else:
+                grads.append(torch.randn(3, *shape, generator=g))
+        assert grads[6].shape[1:] == (256, 7506)
+        assert (grads[6].stride(1) == 1) == (6 not in in_buffer)  # transposed
+        expected = reference_flat_grad(stacked, grads)
+        assert_bitwise(stacked.flat_grad(grads), expected)
+
+
+def test_the_online_networks_head_gradients_are_written_into_its_buffer(monkeypatch):
+    copies = []
+    monkeypatch.setattr(network, "_blocked_copy", lambda g: copies.append(g.shape) or False)
+    cfg = AgentConfig(memory_size=50, network="keras_as_run", updates_per_decision=16)
+    learner = DQNLearner(cfg, seeds=[1, 2])
+    draw = stream(2, seed=0)
+    for _ in range(20):
+        learner.store(draw(), [0, 1])
+    learner.update([0, 1])
+    views = learner.online._grad_views()
+    assert learner.target._grad is None  # the target network has none
+    q = learner.online(draw().grid[:, None], draw().ego[:, None])
+    params = list(learner.online.params.values())
+    grads = torch.autograd.grad(q.sum(), params)
+    same = [network._same(g, v) for g, v in zip(grads, views, strict=True)]
+    assert same == [False] * 6 + [True, False] * 3
+    assert (2, 256, 7506) not in copies
 
 
 # ------------------------------------------------------------------------------------- Adam
@@ -242,3 +337,23 @@ def test_adam_goes_piece_by_piece_only_where_that_is_bitwise_and_pays():
         (i * PIECE, min((i + 1) * PIECE, 3 * (PIECE + 7))) for i in range(4)
     ]
     assert plan[1][2] == [(0, 0, 7), (1, 7, PIECE)]
+
+
+@pytest.mark.parametrize(("k", "size"), [(1, PIECES_FROM + 3), (3, 1000)])
+def test_adams_state_does_not_see_the_sign_of_a_zero_gradient(k, size):
+    """m starts +0 and lerp(+0, +-0, w) is +0; g*g is +0 whichever the sign: a gradient's -0
+    in place of +0 leaves the parameters, moments and step counts bit for bit as they were."""
+    start = torch.randn(k, size, generator=torch.Generator().manual_seed(2))
+    plus, minus = StackedAdam(start.clone(), lr=0.01), StackedAdam(start.clone(), lr=0.01)
+    draw = adam_stream(k, size, seed=3)
+    for step in range(10):
+        grad = draw(step)
+        flipped = torch.where(grad == 0, -0.0, grad)
+        assert bool(torch.signbit(flipped[grad == 0]).all())
+        mask = torch.ones(k, dtype=torch.bool)
+        mask[0] = k == 1 or step % 3 > 0
+        plus.step(grad, mask)
+        minus.step(flipped, mask)
+    for name in ("params", "exp_avg", "exp_avg_sq", "steps"):
+        assert_bitwise(getattr(plus, name), getattr(minus, name))
+    assert not bool(torch.signbit(plus.exp_avg[plus.exp_avg == 0]).any())

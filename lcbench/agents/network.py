@@ -155,18 +155,58 @@ class _RowWindows(torch.autograd.Function):
         return out
 
 
-def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """x (K, M, in) times each agent's weight (K, out, in), plus its bias (K, out)."""
+def _linear(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, into: torch.Tensor | None = None
+) -> torch.Tensor:
+    """x (K, M, in) times each agent's weight (K, out, in), plus its bias (K, out). With one
+    row per agent and gradients on, `_RowLinear`; `into` (K, out, in) is then where the
+    weight's gradient is written (a view of the flat gradient buffer), if given."""
+    if x.shape[1] == 1 and torch.is_grad_enabled():
+        return _RowLinear.apply(x, weight, bias, into)
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
 
+class _RowLinear(torch.autograd.Function):
+    """`_linear` of one row per agent (M = 1: the published code's single-transition steps,
+    after the convolutions), whose weight gradient comes out in the weight's own layout.
+
+    The forward and the input's gradient are autograd's for `torch.baddbmm` call for call. For
+    the weight autograd computes x^T g, (K, in, out), and hands back its transpose, a strided
+    view that costs a transposing copy into the flat gradient (7.7 MB for the Keras network's
+    head.0); here it is g^T x, (K, out, in), written straight into `into` where given (no copy
+    at all). With one row each element is one product x_i g_o either way, and MKL's two
+    orientations give the same bits (zeros' signs included; tested against autograd bitwise,
+    into a buffer and not, in tests/test_agents_update_bits.py)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, into):
+        ctx.save_for_backward(x, weight)
+        ctx.into = into
+        return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        grad_x = grad.bmm(weight) if ctx.needs_input_grad[0] else None
+        grad_weight = None
+        if ctx.needs_input_grad[1]:
+            grad_weight = torch.bmm(grad.transpose(1, 2), x, out=ctx.into)
+        return grad_x, grad_weight, grad.squeeze(1), None
+
+
 def stacked_forward(
-    p: dict[str, torch.Tensor], grid: torch.Tensor, ego: torch.Tensor, network="paper"
+    p: dict[str, torch.Tensor],
+    grid: torch.Tensor,
+    ego: torch.Tensor,
+    network="paper",
+    grads_into: dict[str, torch.Tensor] | None = None,
 ):
     """Q-values (K, B, 3) of K agents' networks, agent k on its own batch grid[k], ego[k].
 
-    `p` maps the layout's names to tensors with a leading agent dimension K.
+    `p` maps the layout's names to tensors with a leading agent dimension K; `grads_into` may
+    name where a head weight's gradient goes (see `_linear`).
     """
+    into = grads_into or {}
     k, b = grid.shape[:2]
     rows = GRID_SHAPE[0]
     windows = grid.reshape(k * b, *GRID_SHAPE).unfold(1, 4, 1).unfold(2, 2, 1)  # kb,42,2,4,2
@@ -184,9 +224,9 @@ def stacked_forward(
         h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*39, 3
         h = h.reshape(k, b, rows - 6, 3).transpose(2, 3).reshape(k, b, CONV_OUT)  # channel-major
     h = torch.cat([h, ego], dim=-1)
-    h = F.relu(_linear(h, *_pair(p, "head.0")))
-    h = F.relu(_linear(h, *_pair(p, "head.2")))
-    return _linear(h, *_pair(p, "head.4"))
+    h = F.relu(_linear(h, *_pair(p, "head.0"), into.get("head.0.weight")))
+    h = F.relu(_linear(h, *_pair(p, "head.2"), into.get("head.2.weight")))
+    return _linear(h, *_pair(p, "head.4"), into.get("head.4.weight"))
 
 
 def _pair(p: dict[str, torch.Tensor], layer: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -198,6 +238,21 @@ def parameters(network: str = "paper") -> int:
 
 
 PARAMETERS = parameters("paper")
+# torch copies a transposed matrix block by block from this size on (copy_transpose_valid in
+# aten/src/ATen/native/Copy.cpp: 360 x 360 elements).
+_BLOCKED_COPY = 360 * 360
+
+
+def _blocked_copy(grad: torch.Tensor) -> bool:
+    """A transposed (K, out, in) weight gradient large enough for torch's blocked transpose."""
+    return (
+        grad.dim() == 3 and grad.stride(1) == 1 and grad.shape[1] * grad.shape[2] >= _BLOCKED_COPY
+    )
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """The same elements of the same memory."""
+    return a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
 
 
 class StackedQNet:
@@ -208,7 +263,10 @@ class StackedQNet:
     """
 
     def __init__(self, flat: torch.Tensor, requires_grad: bool = True, network="paper") -> None:
-        self.flat, self.network = flat, network
+        self.flat, self.network, self.requires_grad = flat, network, requires_grad
+        self._grad: torch.Tensor | None = None  # the gradient buffer (flat_grad)
+        self._views: list[torch.Tensor] = []
+        self._handed_out = False  # views of the buffer went to a forward pass (`__call__`)
         self.params: dict[str, torch.Tensor] = {}
         offset = 0
         for name, shape in layout(network):
@@ -228,15 +286,52 @@ class StackedQNet:
         return cls(torch.stack(rows).to(device), requires_grad, nets[0].network)
 
     def flat_grad(self, grads: list[torch.Tensor]) -> torch.Tensor:
-        """The gradients of `params` (in their order) as one (K, PARAMETERS) tensor."""
-        return torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1)
+        """The gradients of `params` (in their order) as one (K, PARAMETERS) tensor: this
+        network's gradient buffer, overwritten by the next backward pass and call (each
+        gradient bit for bit as `torch.cat` of their reshapes into a new tensor had it).
+
+        A head weight's gradient on one row per agent is already in the buffer (`_RowLinear`
+        wrote it there, see `__call__`). Any other weight's comes out of autograd's batched
+        matrix product transposed, (K, out, in) with strides (., 1, out); reshaping a large one
+        copies it element by element (~15 ms for the Keras network's 1.92M-weight head.0), so
+        a large one is copied as K matrices, with torch's blocked transpose (~4 ms)."""
+        views = self._grad_views()
+        if not self._handed_out and not any(_blocked_copy(g) for g in grads):
+            return torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1, out=self._grad)
+        done = [_same(g, view) for g, view in zip(grads, views, strict=True)]
+        for g, view, there in zip(grads, views, done, strict=True):
+            if there:
+                continue
+            if _blocked_copy(g):
+                for agent in range(g.shape[0]):
+                    view[agent].copy_(g[agent])
+            else:
+                view.copy_(g)
+        return self._grad
+
+    def _grad_views(self) -> list[torch.Tensor]:
+        """The gradient buffer (allocated on first use) as one view per parameter."""
+        if self._grad is None:
+            self._grad = torch.empty_like(self.flat, requires_grad=False)
+            offset, self._views = 0, []
+            for _, shape in layout(self.network):
+                size = math.prod(shape)
+                view = self._grad[:, offset : offset + size].view(self.agents, *shape)
+                self._views.append(view)
+                offset += size
+        return self._views
 
     @property
     def agents(self) -> int:
         return self.flat.shape[0]
 
     def __call__(self, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
-        return stacked_forward(self.params, grid, ego, self.network)
+        into = None
+        if self.requires_grad and torch.is_grad_enabled() and grid.shape[1] == 1:
+            names = [name for name, _ in layout(self.network)]
+            into = {n: v for n, v in zip(names, self._grad_views(), strict=True) if "head" in n}
+            self._handed_out = True
+        return stacked_forward(self.params, grid, ego, self.network, into)
 
     def copy_from(self, other: StackedQNet, agents: torch.Tensor) -> None:
         """Copy the parameters of the agents where `agents` (K,) is True from `other`."""
