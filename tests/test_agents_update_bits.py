@@ -357,3 +357,14 @@ def test_adams_state_does_not_see_the_sign_of_a_zero_gradient(k, size):
     for name in ("params", "exp_avg", "exp_avg_sq", "steps"):
         assert_bitwise(getattr(plus, name), getattr(minus, name))
     assert not bool(torch.signbit(plus.exp_avg[plus.exp_avg == 0]).any())
+
+
+def test_adams_views_of_the_pieces_follow_the_gradient_tensor():
+    adam = StackedAdam(torch.zeros(2, PIECES_FROM // 2 + 3), lr=0.1)
+    first, other = torch.ones(2, PIECES_FROM // 2 + 3), torch.ones(2, PIECES_FROM // 2 + 3)
+    views = adam._piece_views(first)
+    assert adam._piece_views(first)[0][0] is views[0][0]  # made once for the online buffer
+    again = adam._piece_views(other)
+    assert [v[0].data_ptr() for v in again] == [
+        other.data_ptr() + 4 * start for start, _, _ in adam._plan()
+    ]

@@ -62,7 +62,10 @@ class StackedAdam:
         self.steps = torch.zeros(params.shape[0], 1, dtype=torch.float64, device=params.device)
         self._floor = _floor_is_exact(self.beta2, eps)
         self._scratch: torch.Tensor | None = None  # the denominator, then the update
-        self._pieces: list | None = None  # _step_in_pieces' plan
+        self._pieces: list | None = None  # _step_in_pieces' plan, and its views:
+        self._views: list | None = None
+        self._views_key: tuple | None = None
+        self._grad_views: list[torch.Tensor] = []
         self._large = (  # a state worth stepping in pieces, on CPU
             params.numel() >= PIECES_FROM and params.device.type == "cpu" and params.is_contiguous()
         )
@@ -111,23 +114,23 @@ class StackedAdam:
         multiplication with an agent's correction (one IEEE operation, vector or not) go per
         agent's part of a piece. Only on one CPU thread: with more, torch splits a call
         between threads at its own points."""
+        pieces = self._piece_views(grad)
         self.steps += 1
         step_size, correction2_sqrt = self._corrections(self.steps, grad.dtype)
-        p, m, v = self.params.view(-1), self.exp_avg.view(-1), self.exp_avg_sq.view(-1)
-        g = grad.view(-1)
+        self._step_size.copy_(step_size)  # the parts' views read them
+        self._correction2_sqrt.copy_(correction2_sqrt)
         weight1, weight2 = 1 - self.beta1, 1 - self.beta2
-        for start, stop, parts in self._plan():
-            gp, mp, vp = g[start:stop], m[start:stop], v[start:stop]
+        for gp, mp, vp, pp, denom, parts in pieces:
             mp.lerp_(gp, weight1)
             vp.mul_(self.beta2).addcmul_(gp, gp, value=weight2)
-            denom = self._sqrt(vp, self._scratch[: stop - start])
-            for agent, lo, hi in parts:
-                denom[lo:hi].div_(correction2_sqrt[agent])
+            self._sqrt(vp, denom)
+            for part, c2, _ in parts:
+                part.div_(c2)
             denom.add_(self.eps)
-            update = torch.div(mp, denom, out=denom)
-            for agent, lo, hi in parts:
-                update[lo:hi].mul_(step_size[agent])
-            p[start:stop].sub_(update)
+            torch.div(mp, denom, out=denom)
+            for part, _, size in parts:
+                part.mul_(size)
+            pp.sub_(denom)
 
     def _in_pieces(self, grad: torch.Tensor) -> bool:
         return (
@@ -149,8 +152,35 @@ class StackedAdam:
                     for a in range(start // size, (stop - 1) // size + 1)
                 ]
                 self._pieces.append((start, stop, parts))
-            self._scratch = torch.empty(PIECE, dtype=self.params.dtype)
         return self._pieces
+
+    def _piece_views(self, grad: torch.Tensor) -> list[tuple]:
+        """Each piece's (gradient, m, v, parameters, scratch, [(scratch part, sqrt of the
+        agent's correction, its step size)]) as views, made once (the gradient's again when it
+        is another tensor): slicing anew costs ~15 us a piece, a tenth of the step."""
+        key = (grad.data_ptr(), grad.shape, grad.stride())
+        if self._views is None:
+            agents = self.params.shape[0]
+            dtype, device = self.params.dtype, self.params.device
+            self._scratch = torch.empty(PIECE, dtype=dtype, device=device)
+            self._step_size = torch.empty(agents, 1, dtype=dtype, device=device)
+            self._correction2_sqrt = torch.empty(agents, 1, dtype=dtype, device=device)
+            p, m, v = self.params.view(-1), self.exp_avg.view(-1), self.exp_avg_sq.view(-1)
+            self._views = []
+            for start, stop, parts in self._plan():
+                denom = self._scratch[: stop - start]
+                agent_parts = [
+                    (denom[lo:hi], self._correction2_sqrt[a], self._step_size[a])
+                    for a, lo, hi in parts
+                ]
+                self._views.append(
+                    [m[start:stop], v[start:stop], p[start:stop], denom, agent_parts]
+                )
+        if self._views_key != key:
+            g = grad.view(-1)
+            self._grad_views = [g[start:stop] for start, stop, _ in self._plan()]
+            self._views_key = key
+        return [(gp, *views) for gp, views in zip(self._grad_views, self._views, strict=True)]
 
     def _corrections(self, steps: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """Adam's step size and the square root of its second bias correction, (K, 1): in
