@@ -267,6 +267,7 @@ class StackedQNet:
         self._grad: torch.Tensor | None = None  # the gradient buffer (flat_grad)
         self._views: list[torch.Tensor] = []
         self._handed_out = False  # views of the buffer went to a forward pass (`__call__`)
+        self._large: list[int] = []  # parameters with a gradient for the blocked copy
         self.params: dict[str, torch.Tensor] = {}
         offset = 0
         for name, shape in layout(network):
@@ -296,7 +297,7 @@ class StackedQNet:
         copies it element by element (~15 ms for the Keras network's 1.92M-weight head.0), so
         a large one is copied as K matrices, with torch's blocked transpose (~4 ms)."""
         views = self._grad_views()
-        if not self._handed_out and not any(_blocked_copy(g) for g in grads):
+        if not self._handed_out and not any(_blocked_copy(grads[i]) for i in self._large):
             return torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1, out=self._grad)
         done = [_same(g, view) for g, view in zip(grads, views, strict=True)]
         for g, view, there in zip(grads, views, done, strict=True):
@@ -314,8 +315,10 @@ class StackedQNet:
         if self._grad is None:
             self._grad = torch.empty_like(self.flat, requires_grad=False)
             offset, self._views = 0, []
-            for _, shape in layout(self.network):
+            for i, (_, shape) in enumerate(layout(self.network)):
                 size = math.prod(shape)
+                if size >= _BLOCKED_COPY:
+                    self._large.append(i)
                 view = self._grad[:, offset : offset + size].view(self.agents, *shape)
                 self._views.append(view)
                 offset += size
