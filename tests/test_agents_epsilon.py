@@ -71,3 +71,13 @@ def test_the_report_schedule_counts_rounds():
     for _ in range(1000):
         schedule.after_round(0)
     assert schedule.current() == epsilon_report(1000)
+
+
+def test_the_report_schedule_uses_the_configured_start_decay_and_floor():
+    # 0.9 halved per round, floored at 0.1: 0.9, 0.45, 0.225, 0.1125, then 0.05625 -> 0.1.
+    schedule = Epsilon(EpsilonConfig(start=0.9, decay=0.5, floor=0.1))
+    got = [schedule.current()]
+    for _ in range(5):
+        schedule.after_round(0)
+        got.append(schedule.current())
+    assert got == pytest.approx([0.9, 0.45, 0.225, 0.1125, 0.1, 0.1], rel=1e-15)

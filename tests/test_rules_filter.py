@@ -126,3 +126,43 @@ def test_no_car_in_the_target_lane_is_safe():
 def test_bad_parameters_are_refused(kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         RuleFilter(**kwargs)
+
+
+def test_a_distance_of_exactly_the_threshold_is_safe():
+    # Ego at s = 100 m and 20 m/s moving over from d = 4 to d = 0, a car at 108 m in the target
+    # lane at 20 m/s: the gap stays 8 m, and from t = 1.5 s (the ego in the lane) the distance is
+    # the gap itself, 8 m exactly (108 + 20 t - (100 + 20 t) is exact in floating point here).
+    # The veto is for "closer than" the threshold: safe. 1 cm closer: unsafe.
+    f = RuleFilter()
+    assert f.min_distance(100.0, 4.0, 20.0, 0.0, [108.0], [0.0], [20.0]) == 8.0
+    assert f.is_safe(100.0, 4.0, 20.0, 0.0, [108.0], [0.0], [20.0])
+    assert not f.is_safe(100.0, 4.0, 20.0, 0.0, [107.99], [0.0], [20.0])
+
+
+def test_the_smallest_allowed_parameters():
+    # One horizon point (t = 0.02 s): the car 5 m ahead at the ego's speed, the ego 0.4 m on and
+    # 4 (3 u^2 - 2 u^3) = 0.0021 m over (u = 0.4 / 30): 5 m along, 4 - 0.0021 m across.
+    one = RuleFilter(horizon_steps=1)
+    u = 0.4 / 30.0
+    expected = math.hypot(5.0, 4.0 - 4.0 * (3 * u**2 - 2 * u**3))  # 6.4018
+    np.testing.assert_allclose(one.times, [0.02])
+    assert one.min_distance(0, 4, 20, 0, [5.0], [0.0], [20.0]) == pytest.approx(expected)
+    # A zero threshold vetoes nothing (a distance is never negative), even a car at the same spot;
+    # thresholds under 1 m are allowed.
+    assert RuleFilter(threshold_m=0.0).is_safe(0, 0, 20, 0, [0.0], [0.0], [20.0])
+    assert RuleFilter(threshold_m=0.5).is_safe(0, 0, 20, 0, [0.6], [0.0], [20.0])
+    assert not RuleFilter(threshold_m=0.5).is_safe(0, 0, 20, 0, [0.4], [0.0], [20.0])
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"horizon_steps": 0}, "rules.horizon_steps: must be >= 1, got 0"),
+        ({"step_s": 0.0}, "rules.step_s: must be > 0, got 0.0"),
+        ({"threshold_m": -1.0}, "rules.threshold_m: must be >= 0, got -1.0"),
+    ],
+)
+def test_bad_parameters_are_refused_with_their_message(kwargs, message):
+    with pytest.raises(ValueError) as refused:
+        RuleFilter(**kwargs)
+    assert str(refused.value) == message
