@@ -13,7 +13,12 @@ from lcbench.agents.network import (
     _RowWindows,
     make_actor,
     network_of,
+    packed,
+    parameters,
+    row_width,
     stacked_forward,
+    stacked_params,
+    unpacked,
 )
 from lcbench.agents.policies import greedy_policy
 
@@ -86,6 +91,45 @@ def test_the_keras_network_is_the_published_codes_forward_and_backward(batch):
         strict=True,
     ):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("name", ["paper", "keras_as_run"])
+def test_every_parameter_of_every_agent_starts_on_a_64_byte_boundary(name):
+    """As a tensor of its own does: the flat layout pads between parameters and rows
+    (network.ALIGN), packs to the checkpoint's format and back, and keeps its padding zero."""
+    nets = [LaneChangeQNet(name) for _ in range(3)]
+    stacked = StackedQNet.from_nets(nets)
+    assert stacked.flat.shape == (3, row_width(name))
+    assert row_width(name) % 32 == 0 and row_width(name) - parameters(name) < 16 * 13
+    for view in stacked.params.values():
+        assert [view[k].data_ptr() % 64 for k in range(3)] == [0, 0, 0]
+    for k, net in enumerate(nets):
+        row = packed(stacked.flat[k], name)
+        assert row.shape == (parameters(name),)
+        assert torch.equal(row, torch.cat([v.reshape(-1) for v in stacked_params(net).values()]))
+        assert torch.equal(unpacked(row, name), stacked.flat[k])
+    grid, ego = torch.rand(3, 2, 45, 3), torch.rand(3, 2, 3)
+    grads = torch.autograd.grad(stacked(grid, ego).square().sum(), list(stacked.params.values()))
+    flat = stacked.flat_grad(list(grads))
+    assert flat.shape == stacked.flat.shape
+    padding = torch.ones(row_width(name), dtype=torch.bool)
+    padding[unpacked(torch.zeros(parameters(name)) + 1, name) == 1] = False
+    assert int(padding.sum()) == row_width(name) - parameters(name)
+    assert not stacked.flat[:, padding].any() and not flat[:, padding].any()
+
+
+@pytest.mark.parametrize("batch", [1, 3, 16])
+@pytest.mark.parametrize("name", ["paper", "keras_as_run"])
+def test_an_agents_q_values_do_not_depend_on_its_place_among_the_k(name, batch):
+    """Agent k of a stack computes its own module's bits, whatever k (seen to differ on an AMD
+    EPYC in the last place for one-row products before the flat layout was aligned)."""
+    torch.set_num_threads(1)
+    nets = [LaneChangeQNet(name) for _ in range(3)]
+    stacked = StackedQNet.from_nets(nets)
+    grid, ego = torch.rand(3, batch, 45, 3), torch.rand(3, batch, 3)
+    q = stacked(grid, ego)
+    for k, net in enumerate(nets):
+        assert torch.equal(q[k], net(grid[k], ego[k]))
 
 
 def test_k_keras_networks_stack_and_export_and_the_policy_knows_them():

@@ -109,6 +109,27 @@ def test_a_seed_trained_beside_others_gives_what_it_gives_alone():
     assert torch.equal(resumed.online.flat[1], alone.online.flat[0])
 
 
+@pytest.mark.parametrize("slot", [0, 1, 2])
+def test_the_code_learners_seed_gives_what_it_gives_alone_in_every_slot(slot):
+    """The published code's update shape (16 steps of one transition per decision): its
+    one-row matrix products are where MKL's rounding followed the weights' memory alignment on
+    an AMD EPYC (agent 1 of 3 once ended with other weights than alone), which the flat
+    layout's padding (network.ALIGN) removes."""
+
+    def code(seed: int) -> Config:
+        cfg = _cfg(seed=seed)
+        cfg.agent.updates_per_decision, cfg.agent.update_batch = 16, 1
+        return cfg
+
+    alone, (records,), _, _ = _train([code(5)])
+    seeds = [4, 6]
+    seeds.insert(slot, 5)
+    shared, together, _, _ = _train([code(s) for s in seeds])
+    assert together[slot] == records
+    assert torch.equal(shared.online.flat[slot], alone.online.flat[0])
+    assert torch.equal(shared.adam.exp_avg_sq[slot], alone.adam.exp_avg_sq[0])
+
+
 def test_reloaded_checkpoint_picks_the_same_greedy_actions():
     learner, _, checkpoints, _ = _train([_cfg(episodes=2)])
     final = checkpoints[0][-1]

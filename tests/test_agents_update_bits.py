@@ -37,7 +37,9 @@ def reference_linear(x, weight, bias, into=None):
 
 
 def reference_flat_grad(self, grads):
-    return torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1)
+    """The concatenation of the gradients, in the flat layout (its padding zero)."""
+    rows = torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1)
+    return torch.stack([network.unpacked(row, self.network) for row in rows])
 
 
 @torch.no_grad()

@@ -12,6 +12,7 @@ import torch
 import pipelines.train
 from lcbench import tracking
 from lcbench.agents.dqn import DQNLearner, make_checkpoint, train_dqn
+from lcbench.agents.network import packed
 from lcbench.config import AgentConfig, Config, validate
 from lcbench.errors import ConfigError
 from lcbench.tracking import identity
@@ -172,7 +173,7 @@ def test_training_with_device_cpu_is_the_default_and_checkpoints_are_cpu_copies(
     torch.save(last, buffer)
     buffer.seek(0)
     loaded = torch.load(buffer, weights_only=True)
-    assert torch.equal(loaded["agent"]["online"], learner.online.flat[0])
+    assert torch.equal(loaded["agent"]["online"], packed(learner.online.flat[0]))
     again = make_checkpoint(learner, 0, last["records"], last["episode"])
     for key, value in _tensors(again).items():
         assert torch.equal(value, tensors[key]), key

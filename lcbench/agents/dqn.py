@@ -35,7 +35,7 @@ from torchrl.objectives.value.functional import td0_return_estimate
 from tqdm import tqdm
 
 from lcbench.agents.epsilon import Epsilon
-from lcbench.agents.network import LaneChangeQNet, StackedQNet, make_actor
+from lcbench.agents.network import LaneChangeQNet, StackedQNet, make_actor, packed, unpacked
 from lcbench.agents.optim import StackedAdam
 from lcbench.agents.replay import StackedMemory, Transitions
 from lcbench.config import AgentConfig, Config
@@ -189,11 +189,15 @@ class DQNLearner:
         return make_actor(self.online.to_net(agent)).state_dict()
 
     def state_dict(self, agent: int) -> dict:
-        """Agent's state as CPU tensors (copies), whatever the device: checkpoints load anywhere."""
+        """Agent's state as CPU tensors (copies), whatever the device: checkpoints load anywhere.
+        Parameter-sized rows go in packed (no padding), as checkpoints always held them."""
+        adam = self.adam.state_dict(agent)
+        for key in ("exp_avg", "exp_avg_sq"):
+            adam[key] = self._packed(adam[key])
         return {
-            "online": _cpu(self.online.flat[agent]),
-            "target": _cpu(self.target.flat[agent]),
-            "adam": self.adam.state_dict(agent),
+            "online": self._packed(self.online.flat[agent]),
+            "target": self._packed(self.target.flat[agent]),
+            "adam": adam,
             "memory": self.memory.state_dict(agent),
             "rng": {
                 "explore": self.explore_rng[agent].get_state(),
@@ -207,9 +211,12 @@ class DQNLearner:
 
     def load_state_dict(self, agent: int, state: dict) -> None:
         with torch.no_grad():
-            self.online.flat[agent] = state["online"]
-            self.target.flat[agent] = state["target"]
-        self.adam.load_state_dict(agent, state["adam"])
+            self.online.flat[agent] = self._unpacked(state["online"])
+            self.target.flat[agent] = self._unpacked(state["target"])
+        adam = dict(state["adam"])
+        for key in ("exp_avg", "exp_avg_sq"):
+            adam[key] = self._unpacked(adam[key])
+        self.adam.load_state_dict(agent, adam)
         self.memory.load_state_dict(agent, state["memory"])
         self.explore_rng[agent].set_state(state["rng"]["explore"])
         self.replay_rng[agent].set_state(state["rng"]["replay"])
@@ -217,6 +224,12 @@ class DQNLearner:
         self.decisions[agent] = state["decisions"]
         self.target_counter[agent] = state["target_counter"]
         self.exploration[agent].load_state_dict(state["epsilon"])
+
+    def _packed(self, row: torch.Tensor) -> torch.Tensor:
+        return packed(_cpu(row), self.cfg.network)
+
+    def _unpacked(self, values: torch.Tensor) -> torch.Tensor:
+        return unpacked(values, self.cfg.network).to(self.device)
 
 
 def _cpu(tensor: torch.Tensor) -> torch.Tensor:

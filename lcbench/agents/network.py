@@ -2,9 +2,10 @@
 
 `LaneChangeQNet` is the network as a module (its parameters are the checkpoint's, named as
 `nn.Conv2d`/`nn.Linear` name them). `StackedQNet` holds the parameters of K such networks in one
-flat (K, P) tensor and evaluates all K in one pass, each on its own batch, with batched matrix
-products (`torch.baddbmm`): what makes K seeds in one process cheaper than K processes. Both go
-through `stacked_forward`, so there is one arithmetic path; a K = 1 module is the K = 1 case.
+flat (K, W) tensor (each parameter on a 64-byte boundary, see `ALIGN`) and evaluates all K in
+one pass, each on its own batch, with batched matrix products (`torch.baddbmm`): what makes K
+seeds in one process cheaper than K processes. Both go through `stacked_forward`, so there is
+one arithmetic path; a K = 1 module is the K = 1 case.
 
 The convolutions are matrix products over unfolded windows (valid, stride 1; tested equal to
 `nn.Conv2d`): at these sizes they beat oneDNN's convolution, and they batch over agents.
@@ -223,10 +224,17 @@ def stacked_forward(
         h = F.relu(_linear(h, *_pair(p, "conv.2")))
         h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*39, 3
         h = h.reshape(k, b, rows - 6, 3).transpose(2, 3).reshape(k, b, CONV_OUT)  # channel-major
-    h = torch.cat([h, ego], dim=-1)
-    h = F.relu(_linear(h, *_pair(p, "head.0"), into.get("head.0.weight")))
+    h = F.relu(_linear(_joined(h, ego), *_pair(p, "head.0"), into.get("head.0.weight")))
     h = F.relu(_linear(h, *_pair(p, "head.2"), into.get("head.2.weight")))
     return _linear(h, *_pair(p, "head.4"), into.get("head.4.weight"))
+
+
+def _joined(h: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    """The convolutions' features and the ego vector side by side, (K, B, n + 3), every row
+    starting on a 64-byte boundary (a row stride of whole `ALIGN`s), for the reason of `ALIGN`:
+    agent k's rows start at the same alignment whatever k and K are."""
+    width = h.shape[-1] + ego.shape[-1]
+    return F.pad(torch.cat([h, ego], dim=-1), (0, _up(width, ALIGN) - width))[..., :width]
 
 
 def _pair(p: dict[str, torch.Tensor], layer: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -238,6 +246,54 @@ def parameters(network: str = "paper") -> int:
 
 
 PARAMETERS = parameters("paper")
+# Floats between the starts of the flat layout's parameters: every parameter of every agent
+# starts on a 64-byte boundary, as a tensor of its own does (torch's CPU allocator aligns to 64
+# bytes). MKL's matrix-vector kernels (one row: acting, the published code's single-transition
+# steps) round differently at other alignments on some CPUs (seen on an AMD EPYC, not on the
+# Intel Xeon of the reference run): packed end to end, an agent's bits depended on its place
+# among the K and differed from its own module's (tests/test_agents_network.py).
+ALIGN = 16
+# Each agent's row is a multiple of 2 x ALIGN floats (torch's CPU vector loops take 2 x 16
+# floats at a time with AVX-512), so no row ends inside a vector step of the next.
+ROW_ALIGN = 2 * ALIGN
+
+
+def _up(n: int, to: int) -> int:
+    return -(-n // to) * to
+
+
+def slots(network: str = "paper") -> tuple[tuple[str, tuple[int, ...], int], ...]:
+    """Each parameter's name, stacked shape and offset in an agent's row of the flat layout."""
+    out, offset = [], 0
+    for name, shape in layout(network):
+        out.append((name, shape, offset))
+        offset = _up(offset + math.prod(shape), ALIGN)
+    return tuple(out)
+
+
+def row_width(network: str = "paper") -> int:
+    """Floats per agent in the flat layout: the parameters and the padding between them."""
+    name, shape, offset = slots(network)[-1]
+    return _up(offset + math.prod(shape), ROW_ALIGN)
+
+
+def packed(row: torch.Tensor, network: str = "paper") -> torch.Tensor:
+    """An agent's row of the flat layout without its padding: the P parameters end to end, in
+    the layout's order (the checkpoint format, unchanged by the padding)."""
+    return torch.cat([row[o : o + math.prod(shape)] for _, shape, o in slots(network)])
+
+
+def unpacked(values: torch.Tensor, network: str = "paper") -> torch.Tensor:
+    """`packed`'s inverse: a row of the flat layout, zeros in its padding."""
+    row = values.new_zeros(row_width(network))
+    start = 0
+    for _, shape, o in slots(network):
+        size = math.prod(shape)
+        row[o : o + size] = values[start : start + size]
+        start += size
+    return row
+
+
 # torch copies a transposed matrix block by block from this size on (copy_transpose_valid in
 # aten/src/ATen/native/Copy.cpp: 360 x 360 elements).
 _BLOCKED_COPY = 360 * 360
@@ -256,40 +312,40 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 class StackedQNet:
-    """The parameters of K networks as one flat (K, PARAMETERS) tensor, with named views.
+    """The parameters of K networks as one flat (K, row_width) tensor, with named views.
 
     One flat tensor lets the optimizer treat all parameters of all agents in a few operations;
-    the views are leaves that autograd differentiates.
+    the views are leaves that autograd differentiates. The padding between parameters (`ALIGN`)
+    is zero and stays zero: its gradient is zero, so Adam never moves it.
     """
 
     def __init__(self, flat: torch.Tensor, requires_grad: bool = True, network="paper") -> None:
         self.flat, self.network, self.requires_grad = flat, network, requires_grad
         self._grad: torch.Tensor | None = None  # the gradient buffer (flat_grad)
         self._views: list[torch.Tensor] = []
-        self._handed_out = False  # views of the buffer went to a forward pass (`__call__`)
-        self._large: list[int] = []  # parameters with a gradient for the blocked copy
         self.params: dict[str, torch.Tensor] = {}
-        offset = 0
-        for name, shape in layout(network):
-            size = math.prod(shape)
-            view = flat[:, offset : offset + size].view(flat.shape[0], *shape)
+        if flat.shape[1] != row_width(network):
+            raise ValueError(f"flat rows of {flat.shape[1]}, not {row_width(network)}")
+        for name, shape, offset in slots(network):
+            view = flat[:, offset : offset + math.prod(shape)].view(flat.shape[0], *shape)
             self.params[name] = view.requires_grad_(requires_grad)
-            offset += size
 
     @classmethod
     def from_nets(
         cls, nets: list[LaneChangeQNet], requires_grad: bool = True, device="cpu"
     ) -> StackedQNet:
+        network = nets[0].network
         with torch.no_grad():
             rows = [
-                torch.cat([v.reshape(-1) for v in stacked_params(net).values()]) for net in nets
+                unpacked(torch.cat([v.reshape(-1) for v in stacked_params(net).values()]), network)
+                for net in nets
             ]
-        return cls(torch.stack(rows).to(device), requires_grad, nets[0].network)
+        return cls(torch.stack(rows).to(device), requires_grad, network)
 
     def flat_grad(self, grads: list[torch.Tensor]) -> torch.Tensor:
-        """The gradients of `params` (in their order) as one (K, PARAMETERS) tensor: this
-        network's gradient buffer, overwritten by the next backward pass and call (each
-        gradient bit for bit as `torch.cat` of their reshapes into a new tensor had it).
+        """The gradients of `params` (in their order) as one (K, row_width) tensor in the flat
+        layout: this network's gradient buffer, overwritten by the next backward pass and call
+        (each gradient bit for bit as autograd gave it; zeros in the padding).
 
         A head weight's gradient on one row per agent is already in the buffer (`_RowLinear`
         wrote it there, see `__call__`). Any other weight's comes out of autograd's batched
@@ -297,8 +353,6 @@ class StackedQNet:
         copies it element by element (~15 ms for the Keras network's 1.92M-weight head.0), so
         a large one is copied as K matrices, with torch's blocked transpose (~4 ms)."""
         views = self._grad_views()
-        if not self._handed_out and not any(_blocked_copy(grads[i]) for i in self._large):
-            return torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1, out=self._grad)
         done = [_same(g, view) for g, view in zip(grads, views, strict=True)]
         for g, view, there in zip(grads, views, done, strict=True):
             if there:
@@ -313,15 +367,11 @@ class StackedQNet:
     def _grad_views(self) -> list[torch.Tensor]:
         """The gradient buffer (allocated on first use) as one view per parameter."""
         if self._grad is None:
-            self._grad = torch.empty_like(self.flat, requires_grad=False)
-            offset, self._views = 0, []
-            for i, (_, shape) in enumerate(layout(self.network)):
-                size = math.prod(shape)
-                if size >= _BLOCKED_COPY:
-                    self._large.append(i)
-                view = self._grad[:, offset : offset + size].view(self.agents, *shape)
+            self._grad = torch.zeros_like(self.flat, requires_grad=False)
+            self._views = []
+            for _, shape, offset in slots(self.network):
+                view = self._grad[:, offset : offset + math.prod(shape)].view(self.agents, *shape)
                 self._views.append(view)
-                offset += size
         return self._views
 
     @property
@@ -333,7 +383,6 @@ class StackedQNet:
         if self.requires_grad and torch.is_grad_enabled() and grid.shape[1] == 1:
             names = [name for name, _ in layout(self.network)]
             into = {n: v for n, v in zip(names, self._grad_views(), strict=True) if "head" in n}
-            self._handed_out = True
         return stacked_forward(self.params, grid, ego, self.network, into)
 
     def copy_from(self, other: StackedQNet, agents: torch.Tensor) -> None:
