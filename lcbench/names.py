@@ -38,6 +38,9 @@ TAGS = {
     "test_core": "lcbench.test_core",  # a transfer test: the traffic core it was tested in
     "env": "lcbench.env",
     "config_hash": "lcbench.config_hash",
+    # the CPU kind the run computed on (lcbench.semantics.cpu_kind): the learner's float
+    # rounding differs between kinds, so runs are bitwise reproducible on their own kind only
+    "cpu": "lcbench.cpu",
 }
 SEMANTICS_TAG = "lcbench.semantics"  # e.g. "env=1,learner=1" (lcbench/semantics.py)
 GIT_COMMIT_TAG = "lcbench.git_commit"

@@ -9,6 +9,7 @@ from lcbench import tracking
 from lcbench.config import Config
 from lcbench.report.build import GifConfig, ReportConfig, build_report
 from lcbench.report.data import load_runs, package_versions
+from lcbench.semantics import cpu_kind
 from lcbench.tracking.store import PROJECT_DIR, describe_store
 
 
@@ -52,6 +53,15 @@ def test_the_page_shows_the_versions_the_runs_recorded(tmp_path):
         ["torch", "2.12.0", "1"]
     ]
     assert ["mlflow", metadata.version("mlflow"), "3"] in rows
+    assert rows[-1] == ["CPU", cpu_kind(), "3"]
+    client.set_tag(older, "lcbench.cpu", "GenuineIntel AVX512")
+    client.delete_tag(_test_run(client, exp_id, 3), "lcbench.cpu")  # from before the tag
+    rows = package_versions(load_runs(uri, progress=False).runs)
+    assert rows[-3:] == [
+        ["CPU", cpu_kind(), "2"],
+        ["CPU", "GenuineIntel AVX512", "1"],
+        ["CPU", "not recorded", "1"],
+    ]
 
     cfg = ReportConfig(
         tracking_uri=uri,
@@ -62,6 +72,7 @@ def test_the_page_shows_the_versions_the_runs_recorded(tmp_path):
     )
     page = (build_report(cfg).out_dir / "index.html").read_text()
     assert "Package versions" in page
-    assert f'<td class="text">torch</td><td class="text">{torch}</td><td>2</td>' in page
+    assert f'<td class="text">torch</td><td class="text">{torch}</td><td>3</td>' in page
+    assert f'<td class="text">CPU</td><td class="text">{cpu_kind()}</td><td>2</td>' in page
     assert "from MLflow at an SQLite file mlflow.db outside the project" in page
     assert str(tmp_path) not in page

@@ -2,8 +2,12 @@
 
 A change that alters a trajectory or an update without bumping `lcbench.semantics` fails here
 (so no stale run can be reused under a hash that did not change); a bump must update
-tests/golden/semantics.json in the same commit, so review sees both. To regenerate after a
-deliberate change and a bump:
+tests/golden/semantics.json in the same commit, so review sees both. The learner's digest is
+kept per kind of CPU (`lcbench.semantics.cpu_kind`): its float rounding differs between an
+Intel Xeon and an AMD EPYC; the environment's and the short training run's digests are the same
+on both. On a CPU kind with no recorded learner digest that check is skipped, saying so. To
+regenerate after a deliberate change and a bump (other CPU kinds' learner digests are then
+dropped: record them on such a machine), or to record this CPU kind's (unchanged learner):
 
     .venv/bin/python tests/test_semantics.py --write
 """
@@ -16,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 GOLDEN = Path(__file__).with_name("golden") / "semantics.json"
@@ -112,17 +117,18 @@ def current() -> dict:
 
     return {
         "versions": {"env": semantics.ENV, "learner": semantics.LEARNER},
-        "digests": {
-            "env": env_digest(),
-            "learner": learner_digest(),
-            "training": training_digest(),
-        },
+        "digests": {"env": env_digest(), "training": training_digest()},
+        "learner_digests": {semantics.cpu_kind(): learner_digest()},
     }
 
 
-def test_behaviour_changes_come_with_a_semantics_bump():
-    stored = json.loads(GOLDEN.read_text())
-    now = current()
+@pytest.fixture(scope="module")
+def stored_and_now() -> tuple[dict, dict]:
+    return json.loads(GOLDEN.read_text()), current()
+
+
+def test_behaviour_changes_come_with_a_semantics_bump(stored_and_now):
+    stored, now = stored_and_now
     versions, digests = stored["versions"], stored["digests"]
     assert now["versions"] == versions, (
         f"lcbench.semantics is {now['versions']}, {GOLDEN.name} records {versions}: after a bump,"
@@ -133,18 +139,41 @@ def test_behaviour_changes_come_with_a_semantics_bump():
         "the environment's laps changed but lcbench.semantics.ENV did not: bump it (and rerun"
         " what it invalidates) or undo the change"
     )
-    assert now["digests"]["learner"] == digests["learner"], (
-        "the learner's updates changed but lcbench.semantics.LEARNER did not: bump it"
-    )
     assert now["digests"]["training"] == digests["training"], (
         "a training run changed although neither the env's laps nor the learner's updates did"
         " (the training loop?): bump lcbench.semantics.LEARNER"
     )
 
 
+def test_learner_changes_come_with_a_semantics_bump(stored_and_now):
+    from lcbench.semantics import cpu_kind
+
+    stored, now = stored_and_now
+    recorded = stored["learner_digests"]
+    if cpu_kind() not in recorded:
+        pytest.skip(
+            f"no learner digest recorded for this CPU kind ({cpu_kind()!r}; recorded:"
+            f" {', '.join(recorded)}): record it with python tests/test_semantics.py --write"
+        )
+    assert now["learner_digests"][cpu_kind()] == recorded[cpu_kind()], (
+        "the learner's updates changed but lcbench.semantics.LEARNER did not: bump it"
+    )
+
+
+def write() -> dict:
+    """The current digests; other CPU kinds' learner digests kept if the versions did not move."""
+    now = current()
+    if GOLDEN.exists():
+        stored = json.loads(GOLDEN.read_text())
+        if stored["versions"] == now["versions"]:
+            now["learner_digests"] = {**stored["learner_digests"], **now["learner_digests"]}
+    GOLDEN.parent.mkdir(exist_ok=True)
+    GOLDEN.write_text(json.dumps(now, indent=2) + "\n")
+    return now
+
+
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
         sys.exit("usage: python tests/test_semantics.py --write")
-    GOLDEN.parent.mkdir(exist_ok=True)
-    GOLDEN.write_text(json.dumps(current(), indent=2) + "\n")
+    write()
     print(GOLDEN.read_text())

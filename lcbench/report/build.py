@@ -554,6 +554,8 @@ def _html(
     s.text(
         "What the runs above recorded of their packages when they ran (tags "
         "lcbench.version.<package>); a package with two versions was not the same in every run."
+        " The CPU rows say on which kind of CPU they computed (tag lcbench.cpu): the learner's"
+        " float rounding differs between kinds, so a run is bitwise reproducible on its own kind."
     )
     s.table(["Package", "Version", "Runs"], package_versions(data.runs), text_cols=(0, 1))
     sections.append(s)

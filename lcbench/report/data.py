@@ -263,7 +263,8 @@ def load_runs(
 
 def package_versions(runs: pd.DataFrame) -> list[list[str]]:
     """[package, version, number of runs] for each version of a package the runs recorded
-    when they ran (tags `lcbench.version.<package>`), in `tracking.PACKAGES` order."""
+    when they ran (tags `lcbench.version.<package>`), in `tracking.PACKAGES` order, then the
+    kinds of CPU they computed on (tag `lcbench.cpu`)."""
     if "versions" not in runs:
         return []
     counts = Counter(
@@ -274,4 +275,8 @@ def package_versions(runs: pd.DataFrame) -> list[list[str]]:
     )
     order = {package: i for i, package in enumerate(tracking.PACKAGES)}
     ranked = sorted(counts.items(), key=lambda c: (order.get(c[0][0], len(order)), c[0][0], -c[1]))
-    return [[package, version, str(n)] for (package, version), n in ranked]
+    rows = [[package, version, str(n)] for (package, version), n in ranked]
+    if "cpu" in runs:  # the CPU kind (tag lcbench.cpu; runs from before the tag have none)
+        cpus = Counter(c if isinstance(c, str) else "not recorded" for c in runs["cpu"])
+        rows += [["CPU", cpu, str(n)] for cpu, n in cpus.most_common()]
+    return rows

@@ -126,13 +126,15 @@ def current_commit() -> str:
 
 
 def provenance_tags() -> dict[str, str]:
-    """Git commit, dirty flag and package versions of the code that produced a run."""
+    """Git commit, dirty flag and package versions of the code that produced a run, and the
+    kind of CPU it computed on."""
     commit = current_commit()
     dirty = _git("status", "--porcelain", "--untracked-files=no")
     tags = {
         GIT_COMMIT_TAG: commit,
         GIT_DIRTY_TAG: "true" if dirty else "false",
         "mlflow.source.git.commit": commit,
+        TAGS["cpu"]: semantics.cpu_kind(),
     }
     for pkg in PACKAGES:
         try:
