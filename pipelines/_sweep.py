@@ -30,7 +30,7 @@ from hydra_plugins.lcbench_sweeper.grouped_sweeper import PLAN_FILE
 from lcbench import tracking
 from lcbench.config import Config
 from lcbench.errors import first_line
-from lcbench.names import MEAN_LANE_CHANGES, MEAN_SPEED, SAFETY_RATE
+from lcbench.names import LEARNING_METHODS, MEAN_LANE_CHANGES, MEAN_SPEED, METHODS, SAFETY_RATE
 from lcbench.tracking.sweep import SweepRun, open_sweep_run, sweep_params
 
 log = logging.getLogger("lcbench")
@@ -225,10 +225,11 @@ def kind(overrides: list[str]) -> str:
 
 def eta_seconds(records: list[dict], plan: list[list[str]] | None, now: float) -> float | None:
     """Seconds until the sweep ends, from the points measured so far: each point still to run
-    is expected to take the mean time of the measured points of its kind (else of all), the
-    running ones less what they have run, shared among as many jobs as have run at once (but
-    no less than the longest of them). None before any point has been measured, or without
-    the sweeper's plan."""
+    is expected to take the mean time of the measured points of its kind, else of those that
+    learn as it does or not (a baseline only tests: where none was measured yet, the shortest
+    measured point stands in for it, not a training run), the running ones less what they have
+    run, shared among as many jobs as have run at once (but no less than the longest of them).
+    None before any point has been measured, or without the sweeper's plan."""
     if plan is None:
         return None
     measured: dict[str, list[float]] = {}
@@ -237,11 +238,19 @@ def eta_seconds(records: list[dict], plan: list[list[str]] | None, now: float) -
             measured.setdefault(kind(plan[r["num"]]), []).append(r["seconds"])
     if not measured:
         return None
-    overall = mean(s for times in measured.values() for s in times)
+
+    def learns(method: str) -> bool:  # a point without a method override: as a learner
+        return method in LEARNING_METHODS or method not in METHODS
 
     def expected(num: int) -> float:
-        times = measured.get(kind(plan[num]))
-        return mean(times) if times else overall
+        method = kind(plan[num])
+        if method in measured:
+            return mean(measured[method])
+        alike = [s for m, times in measured.items() if learns(m) == learns(method) for s in times]
+        if alike:
+            return mean(alike)
+        every = [s for times in measured.values() for s in times]
+        return mean(every) if learns(method) else min(every)
 
     seen = {r["num"] for r in records}
     running = [r for r in records if r["status"] == "RUNNING" and r["num"] < len(plan)]

@@ -171,6 +171,29 @@ def test_one_line_per_finished_point_with_progress_and_eta(tmp_path):
     assert outcomes == ["finished", "finished", "finished", "skipped", "failed"]
 
 
+def test_the_eta_expects_a_baseline_to_take_a_baselines_time():
+    """Points of a kind not measured yet take the mean of those that learn as they do or not;
+    a baseline with no baseline measured takes the shortest point, not a training run's."""
+    plan = [["method=dqn", "seed=0"], ["method=rule_dqn", "seed=0"], ["method=keep_lane", "seed=0"]]
+    plan += [["method=mobil", "seed=0"], ["method=rules_only", "seed=0"]]
+    now = 10_000.0
+    records = [
+        {"num": 0, "status": "COMPLETED", "seconds": 400.0, "started": now - 800.0},
+        {"num": 1, "status": "COMPLETED", "seconds": 200.0, "started": now - 400.0},
+    ]
+    records = [{**r, "result": {"ran": True}} for r in records]
+    # three baselines left, none measured: 200 s each (the shortest), one job at a time
+    assert _sweep.eta_seconds(records, plan, now) == 3 * 200.0
+    records.append(
+        {"num": 2, "status": "COMPLETED", "seconds": 20.0, "started": now, "result": {"ran": True}}
+    )
+    assert _sweep.eta_seconds(records, plan, now) == 2 * 20.0  # mobil, rules_only: as keep_lane
+    plan.append(["method=dqn", "seed=1"])
+    assert _sweep.eta_seconds(records, plan, now) == 2 * 20.0 + 400.0
+    plan.append(["method=rule_dqn", "seed=1", "agent.lr=0.01"])
+    assert _sweep.eta_seconds(records, plan, now) == 2 * 20.0 + 400.0 + 200.0
+
+
 def test_durations_read_as_a_person_would():
     assert _sweep.duration(384) == "6.4 min"
     assert _sweep.duration(25 * 60 + 10) == "25 min"
