@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from lcbench.report import bootstrap
 from lcbench.report.bootstrap import (
     Interval,
     bootstrap_ci,
@@ -225,3 +226,12 @@ def test_another_statistic_is_called_with_its_axis():
     low, high = hand_interval(medians, 0.9)
     iv = bootstrap_ci(SAMPLE, statistic=median, n_resamples=500, seed=6, confidence=0.9)
     assert_interval(iv, 1.1, min(low, 1.1), max(high, 1.1), 7)
+
+
+@pytest.mark.parametrize("chunk_elements", [1, 7, 20, 10**9])
+def test_resampling_in_chunks_draws_the_same_resamples(monkeypatch, chunk_elements):
+    # The chunks only bound memory: numpy's Generator draws a (k, n) block as k (1, n) rows in
+    # turn, so any chunk size gives the interval of one unchunked draw.
+    expected = bootstrap_ci(SAMPLE, n_resamples=50, seed=3)
+    monkeypatch.setattr(bootstrap, "_CHUNK_ELEMENTS", chunk_elements)
+    assert bootstrap_ci(SAMPLE, n_resamples=50, seed=3) == expected

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from lcbench.names import METHOD_LABELS
-from lcbench.report.bootstrap import Interval, bootstrap_ci
+from lcbench.report.bootstrap import NO_INTERVAL, Interval, bootstrap_ci
 from lcbench.report.data import RunData
 from lcbench.report.robust import poi_interval
 from lcbench.report.tables import ABLATION_METRICS, BootstrapConfig, cell, per_run_stats
@@ -129,7 +129,7 @@ def claim_difference(
     """The paired difference of a claim over the seeds that have both sides."""
     a, b, seeds = _claim_sides(claim, stats, early)
     if not seeds:
-        return Interval(float("nan"), float("nan"), float("nan"), 0), []
+        return NO_INTERVAL, []
     return bootstrap_ci(a - b, **boot.kwargs()), seeds
 
 

@@ -16,9 +16,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy import stats
 
-from lcbench.report.bootstrap import Interval
-
-NO_INTERVAL = Interval(float("nan"), float("nan"), float("nan"), 0)
+from lcbench.report.bootstrap import NO_INTERVAL, Interval
 
 
 def iqm(values, axis: int = -1):
