@@ -190,6 +190,33 @@ def test_a_lane_change_into_a_sumo_car_alongside_is_a_collision():
     env.close()
 
 
+def test_with_struck_cars_staying_the_struck_car_brakes_to_a_stop_in_its_lane_counted_once():
+    env = make(struck_cars_stay=True)
+    env.reset(seed=0)
+    scene(env, 1, 20.0, cars=[(40.0, 1, 15.0), (2.0, 0, 20.0)])
+    spawned = env.traffic.spawned
+    _, _, _, _, info = env.step(2)  # one decision, ~1 s of steps: the change into the car
+    assert info["lane_changed"] and info["collisions"] == 1
+    assert env.traffic.spawned == spawned  # nothing re-entered: the struck car is still there
+    snap = env.traffic.snapshot()
+    struck = int(np.argmin(snap.lane))
+    assert snap.lane[struck] == 0 and abs(snap.x[struck] - env.vehicle.position[0]) < 30.0
+    assert 0.0 < snap.speed[struck] < 20.0 * (1 - DT) ** 10  # braking since the contact
+    speeds = [snap.speed[struck]]
+    for _ in range(5):  # highway-env's crashed car, step by step: v <- v - v * dt
+        env.traffic.step(DT)
+        speeds.append(env.traffic.snapshot().speed[struck])
+    np.testing.assert_allclose(speeds[1:], np.array(speeds[:-1]) * (1 - DT), rtol=1e-3)
+    while env.traffic.spawned == spawned:  # until the wreck, left behind, leaves the window
+        _, _, terminated, truncated, info = env.step(0)
+        assert info["collisions"] == 0 and not (terminated or truncated)
+        snap = env.traffic.snapshot()
+        if env.traffic.spawned == spawned:
+            assert snap.lane[struck] == 0 and snap.speed[struck] < speeds[-1] + 1e-9
+    assert info["episode_collisions"] == 1
+    env.close()
+
+
 def test_the_rule_filter_vetoes_that_change():
     env = make(rules={"enabled": True})
     env.reset(seed=0)

@@ -106,11 +106,11 @@ def test_a_core_the_world_cannot_run_is_refused_in_one_line():
 
 
 def test_the_entry_point_refuses_it_with_exit_2(run_pipeline):
-    proc = run_pipeline("pipelines.evaluate", "world=struck_stay", "test.traffic_core=sumo")
+    proc = run_pipeline("pipelines.evaluate", "world=no_yield", "test.traffic_core=sumo")
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("lcbench-evaluate: error: test.traffic_core=")
-    assert "env.struck_cars_stay=True: supported by" in lines[0]
+    assert "env.traffic_sees_ego=False: supported by traffic_core=fast only" in lines[0]
 
 
 @pytest.fixture

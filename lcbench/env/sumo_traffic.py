@@ -24,7 +24,12 @@ SUMO only reports, and `--collision.mingap-factor 0`: only a real overlap counts
 highway-env's polygon test). They map onto the contract as the other cores do: every traffic
 car that touched the ego counts (`StepEvents.ego_collisions`, at least 1), every other colliding
 pair of traffic cars is one entry at its midpoint x, and every car involved is removed and
-re-enters at the far end of the window (SUMO itself never removes or stops the ego).
+re-enters at the far end of the window (SUMO itself never removes or stops the ego). With
+`struck_cars_stay` the cars involved stay instead, as wrecks that brake to a stop as
+highway-env's crashed cars do (deceleration = speed, no lane change; lcbench sets their speed
+every step, SUMO's own limits off for them) until they leave the window, and a contact lasting
+several steps counts once (the base class's rule); SUMO's cars behind a wreck brake for it with
+their own car following.
 
 Time: SUMO's clock counts whole milliseconds, and the env's step (1/15 s by default) is not one.
 SUMO steps `round(dt, 3)` s, and every quantity with time in it is given to SUMO in its time
@@ -264,6 +269,7 @@ class SumoTraffic(TrafficCore):
         self._snapshot: TrafficSnapshot | None = None
         self._next_id = 0
         self._missing = 0
+        self._wrecks: set[str] = set()
         self._render: dict[str, IDMVehicle] = {}
         self.seed: int | None = None
         self.sumo_seconds = 0.0
@@ -387,6 +393,7 @@ class SumoTraffic(TrafficCore):
             libsumo.vehicle.setSpeedMode(EGO, 0)
             libsumo.vehicle.setLaneChangeMode(EGO, 0)
             self._clear()
+            self._forget_contacts()
             for x, lane, desired in self._initial_slots(ego_x):
                 initial = desired if x > ego_x else min(desired, 0.5 * desired + ego_speed)
                 self._add(x, lane, initial, desired)
@@ -400,6 +407,7 @@ class SumoTraffic(TrafficCore):
         self._check_live()
         try:
             self._clear()
+            self._forget_contacts()
             for x, lane, speed, desired in vehicles:
                 self._add(x, lane, speed, desired)
             ego = self.ego
@@ -424,6 +432,7 @@ class SumoTraffic(TrafficCore):
             ego.step(dt)
             x, y, h = self._sumo_pose(ego.position, ego.heading, ego.LENGTH)
             libsumo.vehicle.moveToXY(EGO, "", -1, x, y, h, 2)
+            self._brake_wrecks(dt)
             start = time.perf_counter()
             libsumo.simulationStep()
             self.sumo_seconds += time.perf_counter() - start
@@ -470,6 +479,7 @@ class SumoTraffic(TrafficCore):
 
     def _remove(self, vid: str) -> float:
         """Take a car out of SUMO; its x."""
+        self._wrecks.discard(vid)
         k = self._ids.index(vid)
         libsumo.vehicle.unsubscribe(vid)
         libsumo.vehicle.remove(vid)
@@ -504,6 +514,7 @@ class SumoTraffic(TrafficCore):
             self._h[k] = math.atan2(-cos, sin)
             self._lane[k] = min(max(math.floor(y / width + 0.5), 0), lanes - 1)
         for vid in gone:
+            self._wrecks.discard(vid)
             k = self._ids.index(vid)
             for values in (self._ids, self._x, self._y, self._v, self._h, self._lane):
                 del values[k]
@@ -514,7 +525,6 @@ class SumoTraffic(TrafficCore):
     def _resolve(self, collisions) -> StepEvents:
         """SUMO's collisions onto the contract (see the module's docstring), then recycling:
         the cars involved re-enter at the other end of the window, as on the other cores."""
-        events = StepEvents()
         hits: list[str] = []
         pairs: list[tuple[str, str]] = []
         for collision in collisions:
@@ -526,22 +536,38 @@ class SumoTraffic(TrafficCore):
             elif a in self._ids and b in self._ids:
                 pairs.append((a, b))
         crashed = list(hits)
-        reported: set[frozenset[str]] = set()
+        reported: dict[frozenset[str], float] = {}
         for a, b in pairs:
             crashed += [v for v in (a, b) if v not in crashed]
             pair = frozenset((a, b))
             if a in hits or b in hits or pair in reported:
                 continue
-            reported.add(pair)
             xa, xb = self._x[self._ids.index(a)], self._x[self._ids.index(b)]
-            events.traffic_collision_x.append((xa + xb) / 2)
-        if hits:
-            events.ego_collisions = len(hits)
-        ego_x = float(self.ego.position[0])
-        for vid in crashed:
-            self._recycle(vid, ahead=self._x[self._ids.index(vid)] < ego_x)
+            reported[pair] = (xa + xb) / 2
+        events = self._events(bool(hits), set(hits), reported)
+        if self.params.struck_cars_stay:
+            for vid in crashed:
+                self._wreck(vid)
+        else:
+            ego_x = float(self.ego.position[0])
+            for vid in crashed:
+                self._recycle(vid, ahead=self._x[self._ids.index(vid)] < ego_x)
         self._recycle_out_of_window()
         return events
+
+    def _wreck(self, vid: str) -> None:
+        """A struck car: SUMO no longer drives it (lcbench brakes it, it keeps its lane)."""
+        if vid not in self._wrecks:
+            self._wrecks.add(vid)
+            libsumo.vehicle.setSpeedMode(vid, 0)
+            libsumo.vehicle.setLaneChangeMode(vid, 0)
+
+    def _brake_wrecks(self, dt: float) -> None:
+        """highway-env's crashed car over one step: acceleration = -speed."""
+        s = self.options.time_scale
+        for vid in self._wrecks:
+            v = self._v[self._ids.index(vid)]
+            libsumo.vehicle.setSpeed(vid, max(v - v * dt, 0.0) / s)
 
     def _recycle_out_of_window(self) -> None:
         while self._missing and self._spawn(ahead=bool(self.rng.integers(2))):
