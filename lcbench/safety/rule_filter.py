@@ -10,6 +10,7 @@ unsafe.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,9 +55,11 @@ class RuleFilter:
         cars_speed: np.ndarray,
     ) -> float:
         """Smallest predicted ego-car distance over the horizon (inf when no car is given)."""
-        cars_s = np.asarray(cars_s, dtype=float)
+        # dtype: integer positions give the same floats (the prediction below adds float arrays),
+        # so mutating it gives equivalent mutants
+        cars_s = np.asarray(cars_s, dtype=float)  # pragma: no mutate
         if cars_s.size == 0:
-            return float("inf")
+            return math.inf
         ego_s, ego_d = self.ego_path(s, d, speed, target_d)
         car_s = cars_s[:, None] + np.asarray(cars_speed, dtype=float)[:, None] * self.times
         car_d = np.asarray(cars_d, dtype=float)[:, None]
