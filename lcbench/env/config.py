@@ -25,7 +25,6 @@ COLLISION_SHAPES = ("polygon", "box")
 CORE_OPTIONS = {
     "traffic_sees_ego": ("fast",),
     "collision_shape": ("fast",),
-    "struck_cars_stay": ("fast", "highway_env", "sumo"),
 }
 """The world options that only some traffic cores implement (the others refuse them)."""
 MIN_SPAWN_GAP_M = 12.0
