@@ -55,14 +55,15 @@ class RuleFilter:
         cars_speed: np.ndarray,
     ) -> float:
         """Smallest predicted ego-car distance over the horizon (inf when no car is given)."""
-        # dtype: integer positions give the same floats (the prediction below adds float arrays),
-        # so mutating it gives equivalent mutants
+        # The dtypes: integer inputs give the same floats (every one meets a float array in the
+        # arithmetic below), so mutating them gives equivalent mutants.
         cars_s = np.asarray(cars_s, dtype=float)  # pragma: no mutate
         if cars_s.size == 0:
             return math.inf
         ego_s, ego_d = self.ego_path(s, d, speed, target_d)
-        car_s = cars_s[:, None] + np.asarray(cars_speed, dtype=float)[:, None] * self.times
-        car_d = np.asarray(cars_d, dtype=float)[:, None]
+        speeds = np.asarray(cars_speed, dtype=float)  # pragma: no mutate
+        car_s = cars_s[:, None] + speeds[:, None] * self.times
+        car_d = np.asarray(cars_d, dtype=float)[:, None]  # pragma: no mutate
         distance = np.hypot(car_s - ego_s[None, :], car_d - ego_d[None, :])
         return float(distance.min())
 
