@@ -235,3 +235,13 @@ def test_resampling_in_chunks_draws_the_same_resamples(monkeypatch, chunk_elemen
     expected = bootstrap_ci(SAMPLE, n_resamples=50, seed=3)
     monkeypatch.setattr(bootstrap, "_CHUNK_ELEMENTS", chunk_elements)
     assert bootstrap_ci(SAMPLE, n_resamples=50, seed=3) == expected
+
+
+def test_a_pair_with_a_missing_value_on_either_side_is_dropped():
+    # A seed whose metric is missing (None) under one method has no difference: the interval is
+    # the one of the remaining pairs' differences.
+    a = [1.5, None, 2.0, 0.5, 1.0]
+    b = [1.0, 2.0, 1.0, None, 0.75]
+    iv = paired_difference_ci(a, b, seed=4, n_resamples=300)
+    low, high = hand_interval(hand_means([0.5, 1.0, 0.25], 300, np.random.default_rng(4)), 0.95)
+    assert_interval(iv, 1.75 / 3, low, high, 3)
