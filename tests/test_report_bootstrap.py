@@ -245,3 +245,11 @@ def test_a_pair_with_a_missing_value_on_either_side_is_dropped():
     iv = paired_difference_ci(a, b, seed=4, n_resamples=300)
     low, high = hand_interval(hand_means([0.5, 1.0, 0.25], 300, np.random.default_rng(4)), 0.95)
     assert_interval(iv, 1.75 / 3, low, high, 3)
+
+
+def test_the_default_is_ten_thousand_resamples():
+    # A sample whose resampled means are (almost) all distinct, so that one resample more or less
+    # moves the interpolated quantiles.
+    values = np.sqrt(np.arange(2.0, 22.0))
+    low, high = hand_interval(hand_means(values, 10_000, np.random.default_rng(0)), 0.95)
+    assert_interval(bootstrap_ci(values), values.mean(), low, high, 20)
