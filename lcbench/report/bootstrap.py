@@ -77,7 +77,7 @@ def bootstrap_ci(
     arr = _clean(values)
     if arr.size == 0:
         return NO_INTERVAL
-    estimate = float(statistic(arr, axis=0))
+    estimate = float(statistic(arr, axis=0))  # pragma: no mutate (1-D: axis=None is the same)
     rng = np.random.default_rng(seed)
     stats = _resampled_stats(arr, n_resamples, rng, statistic)
     alpha = (1.0 - confidence) / 2.0
