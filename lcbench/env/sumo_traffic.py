@@ -524,7 +524,8 @@ class SumoTraffic(TrafficCore):
     # ------------------------------------------------------------------ collisions, the window
     def _resolve(self, collisions) -> StepEvents:
         """SUMO's collisions onto the contract (see the module's docstring), then recycling:
-        the cars involved re-enter at the other end of the window, as on the other cores."""
+        the cars involved re-enter at the other end of the window (or, with
+        `struck_cars_stay`, stay as wrecks), as on the other cores."""
         hits: list[str] = []
         pairs: list[tuple[str, str]] = []
         for collision in collisions:
