@@ -445,7 +445,7 @@ class BatchedThroughput:
     """One measured `train_dqn` call: K agents, each `decisions / agents` decisions after a
     warm-up lap, every one of them with its round of updates; CPU seconds by part."""
 
-    learner: str  # paper or code
+    learner: str  # paper, code or paper_bf16
     network: str
     agents: int
     decisions: int  # over all agents
@@ -459,6 +459,7 @@ class BatchedThroughput:
     rss_bytes: int  # this process's resident memory after the call, the learner alive
     peak_rss_bytes: int  # this process's peak so far
     gemm_gflops: float = float("nan")  # this core's best matrix-product rate, right after
+    precision: str = "float32"  # agent.precision
 
     @property
     def decisions_per_cpu_s(self) -> float:
@@ -587,6 +588,7 @@ def batched_training(
         rss_bytes=rss,
         peak_rss_bytes=peak,
         gemm_gflops=gflops,
+        precision=base.agent.precision,
     )
 
 
@@ -610,8 +612,9 @@ def format_batched(results: list[BatchedThroughput]) -> list[str]:
         first = runs[0]
         flop = PASSES_PER_UPDATE * forward_flop(first.batch_size, first.network)
         steps, size = first.updates_per_decision, first.batch_size // first.updates_per_decision
+        products = "" if first.precision == "float32" else f", {first.precision} matrix products"
         lines.append(
-            f"{name} learner ({first.network} network; per decision {steps} gradient"
+            f"{name} learner ({first.network} network{products}; per decision {steps} gradient"
             f" step{'s' * (steps > 1)} of {size} transition{'s' * (size > 1)} from one"
             f" {first.batch_size}-transition draw): {first.decisions // first.agents} decisions"
             " per agent after a warm-up lap"
@@ -829,6 +832,32 @@ GOALS = (  # (what, numerator, denominator, goal): issue 11, by agent-decisions 
     ("K=5 paper learner over SB3", ("paper", 5), "sb3", 2.5),
     ("K=5 code learner over K=1", ("code", 5), ("code", 1), 4.0),
 )
+
+
+def format_precision(results: list[BatchedThroughput]) -> list[str]:
+    """The bfloat16 mode beside float32 at each K both were measured at: reported apart, since
+    no goal counts it (the issue's goals are float32's)."""
+    rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}
+    lines = []
+    for (learner, k), rate in rates.items():
+        if learner != "paper_bf16" or ("paper", k) not in rates:
+            continue
+        lines.append(
+            f"  K={k}: {rate:.1f} agent-decisions per CPU-second, {rate / rates['paper', k]:.2f}x"
+            f" float32 at K={k}"
+            + (
+                f", {rate / rates['paper', 1]:.2f}x float32 at K=1"
+                if ("paper", 1) in rates and k != 1
+                else ""
+            )
+        )
+    if not lines:
+        return []
+    return [
+        "bfloat16 matrix products (agent.precision=bfloat16, an optional speed mode, never the"
+        " reference's; no goal counts it):",
+        *lines,
+    ]
 
 
 def format_goals(results: list[BatchedThroughput], peer: PeerThroughput | None) -> list[str]:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from lcbench.checks import check_fields, choice, fail, number
 from lcbench.env.config import TRAFFIC_CORES, EnvConfig, check_env_config
 from lcbench.errors import ConfigError
-from lcbench.names import METHODS, NETWORKS
+from lcbench.names import METHODS, NETWORKS, PRECISIONS
 
 EPSILON_SCHEDULES = ("report", "staged")
 DEVICES = ("cpu", "cuda")
@@ -52,6 +52,9 @@ class AgentConfig:
     memory_size: int = number(20_000, 1, 10_000_000, doc="transitions per memory")
     target_update_every: int = number(10, 1, 1_000_000, doc="rounds between target copies")
     network: str = choice("paper", NETWORKS)  # keras_as_run: as the published code built it
+    # bfloat16: the network's matrix products in bfloat16 (parameters, Adam and the loss stay
+    # float32), an optional speed mode for CPUs with bf16 units; never the reference's
+    precision: str = choice("float32", PRECISIONS)
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
 
 

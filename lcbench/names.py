@@ -22,6 +22,8 @@ METHOD_LABELS = {
 CORE_LABELS = {"fast": "highway-env", "highway_env": "highway-env", "sumo": "SUMO"}
 REWARDS = tuple(REWARD_VARIANTS)
 NETWORKS = ("paper", "keras_as_run")  # the Q-network as the report has it, as Keras built it
+# The learner's matrix products: float32 (the reference), or bfloat16 by autocast (a speed mode)
+PRECISIONS = ("float32", "bfloat16")
 STAGES = ("train", "test")
 
 # ----------------------------------------------------------------------------- tags

@@ -18,7 +18,9 @@ Measured in one run, printed as each part finishes:
 - the peer: Stable-Baselines3's DQN with lcbench's network on the same env and
   hyperparameters (`sb3_decisions`), timed the same way; one line saying it is skipped where
   stable_baselines3 is not installed (it is in the dev extra);
-- the ratios against issue 11's goals, each met or not.
+- the ratios against issue 11's goals, each met or not;
+- the paper learner with its matrix products in bfloat16 (`agent.precision=bfloat16`), beside
+  float32 at each K: an optional speed mode, reported apart (no goal counts it).
 Everything it measures is `lcbench.bench`. CPU time is this process's (time.process_time): on a
 shared machine the steadier figure; wall time is printed beside it.
 
@@ -71,7 +73,12 @@ def run(c: BenchConfig, out=print) -> None:
         " CPU-second = total CPU seconds / (K x decisions); CPU time by time.process_time):"
     )
     batched = []
-    for name, decisions in (("paper", c.batched_decisions), ("code", c.code_decisions)):
+    sections = (
+        ("paper", c.batched_decisions),
+        ("code", c.code_decisions),
+        ("paper_bf16", c.batched_decisions),
+    )
+    for name, decisions in sections:
         runs = [
             bench.batched_training(learners[name], k, decisions, c.seed, name, c.warm_decisions)
             for k in c.batched_agents
@@ -81,15 +88,21 @@ def run(c: BenchConfig, out=print) -> None:
     peer = bench.sb3_throughput(learners["paper"], c.sb3_decisions, c.seed, c.warm_decisions)
     out("\n".join(bench.format_peer(peer)))
     out("\n".join(bench.format_goals(batched, peer)))
+    out("\n".join(bench.format_precision(batched)))
 
 
 def learner_configs(c: BenchConfig) -> dict[str, Config]:
     """The runs the batched section trains: the default world with the paper learner (agent
-    defaults) and with the published code's (conf/agent/original_code.yaml), composed as the
-    train entry point composes them, with the bench's env overrides."""
+    defaults), with the published code's (conf/agent/original_code.yaml) and with the paper
+    learner's matrix products in bfloat16 (reported apart), composed as the train entry point
+    composes them, with the bench's env overrides."""
     out = {}
-    for name, agent in (("paper", "dqn_paper"), ("code", "original_code")):
-        overrides = [f"agent={agent}", f"threads={c.train_threads}", "progress=false"]
+    for name, agent, extra in (
+        ("paper", "dqn_paper", []),
+        ("code", "original_code", []),
+        ("paper_bf16", "dqn_paper", ["agent.precision=bfloat16"]),
+    ):
+        overrides = [f"agent={agent}", f"threads={c.train_threads}", "progress=false", *extra]
         cfg = to_config(compose_config("config", overrides))
         cfg.env = EnvConfig.from_dict({**cfg.env.as_dict(), **dict(c.env)})
         out[name] = cfg

@@ -114,6 +114,18 @@ class MlflowServer:
             time.sleep(0.2)
 
 
+@pytest.fixture
+def one_thread():
+    """One torch thread, as a run sets it (threads=1): a batched matrix product then splits
+    alike for any K, so the bitwise tests of the learner compare like with like."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(autouse=True)
 def _restore_torch_threads():
     """The stages set torch's thread count for the whole process (configure_process); put it

@@ -15,13 +15,7 @@ from lcbench.agents.network import make_actor
 from lcbench.agents.replay import Transitions
 from lcbench.config import AgentConfig
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # a run's thread count (threads=1): matmuls split alike for any K
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def stream(k: int, seed: int = 0):

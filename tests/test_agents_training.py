@@ -17,13 +17,7 @@ from lcbench.config import Config
 from lcbench.env.laps import LoopedLaps, episode_seed
 from lcbench.names import EPISODE_METRICS
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # as a run sets it (threads=1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cfg(episodes: int = 3, lap: float = 150.0, seed: int = 7) -> Config:

@@ -22,13 +22,7 @@ from lcbench.agents.optim import PIECE, PIECES_FROM, SQRT_FLOOR, StackedAdam, _f
 from lcbench.agents.replay import Transitions
 from lcbench.config import AgentConfig
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # a run's thread count (threads=1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ---------------------------------------------------------------- the code before, as reference

@@ -61,6 +61,8 @@ def test_every_bench_section_prints(bench_text):
         "Goals (issue 11), by agent-decisions per CPU-second:",
         "K=1 paper learner over SB3:",
         "K=5 paper learner over K=1 (today's path): not measured (goal >= 2.5x)",
+        "paper_bf16 learner (paper network, bfloat16 matrix products; per decision 1 gradient",
+        "bfloat16 matrix products (agent.precision=bfloat16, an optional speed mode",
     ):
         assert expected in text, expected
     assert "nan" not in text.split("DQN training")[1]
@@ -72,6 +74,12 @@ def test_every_bench_section_prints(bench_text):
         assert [s.split()[0] for s in shares.split(", ")] == list(bench.BATCHED_PARTS)
         assert "one agent's update round:" in block and "FLOP bound" in block
     assert "4 passes x 160.7 MFLOP" in text.split("code learner (")[1]  # the Keras network's
+    precision = text.split("bfloat16 matrix products (agent.precision")[1]
+    for k in (1, 2):
+        assert re.search(
+            rf"K={k}: \d+\.\d agent-decisions per CPU-second, \d+\.\d\dx float32 at K={k}",
+            precision,
+        )
 
 
 def test_the_sb3_peer_prints_when_installed(bench_text):

@@ -21,7 +21,7 @@ from torch import nn
 from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 
-from lcbench.names import NETWORKS
+from lcbench.names import NETWORKS, PRECISIONS
 
 GRID_SHAPE = (45, 3)
 N_ACTIONS = 3
@@ -162,7 +162,7 @@ def _linear(
     """x (K, M, in) times each agent's weight (K, out, in), plus its bias (K, out). With one
     row per agent and gradients on, `_RowLinear`; `into` (K, out, in) is then where the
     weight's gradient is written (a view of the flat gradient buffer), if given."""
-    if x.shape[1] == 1 and torch.is_grad_enabled():
+    if x.shape[1] == 1 and torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type):
         return _RowLinear.apply(x, weight, bias, into)
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
@@ -319,8 +319,17 @@ class StackedQNet:
     is zero and stays zero: its gradient is zero, so Adam never moves it.
     """
 
-    def __init__(self, flat: torch.Tensor, requires_grad: bool = True, network="paper") -> None:
+    def __init__(
+        self,
+        flat: torch.Tensor,
+        requires_grad: bool = True,
+        network="paper",
+        precision: str = "float32",
+    ) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
         self.flat, self.network, self.requires_grad = flat, network, requires_grad
+        self.precision = precision
         self._grad: torch.Tensor | None = None  # the gradient buffer (flat_grad)
         self._views: list[torch.Tensor] = []
         self.params: dict[str, torch.Tensor] = {}
@@ -332,7 +341,11 @@ class StackedQNet:
 
     @classmethod
     def from_nets(
-        cls, nets: list[LaneChangeQNet], requires_grad: bool = True, device="cpu"
+        cls,
+        nets: list[LaneChangeQNet],
+        requires_grad: bool = True,
+        device="cpu",
+        precision: str = "float32",
     ) -> StackedQNet:
         network = nets[0].network
         with torch.no_grad():
@@ -340,7 +353,7 @@ class StackedQNet:
                 unpacked(torch.cat([v.reshape(-1) for v in stacked_params(net).values()]), network)
                 for net in nets
             ]
-        return cls(torch.stack(rows).to(device), requires_grad, network)
+        return cls(torch.stack(rows).to(device), requires_grad, network, precision)
 
     def flat_grad(self, grads: list[torch.Tensor]) -> torch.Tensor:
         """The gradients of `params` (in their order) as one (K, row_width) tensor in the flat
@@ -379,6 +392,13 @@ class StackedQNet:
         return self.flat.shape[0]
 
     def __call__(self, grid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """Q-values (K, B, 3) in float32. With precision bfloat16 the matrix products run under
+        torch's autocast (bf16 inputs, float32 accumulation inside the kernel; autograd casts
+        the gradients back to the float32 parameters); each agent's slice is still its own."""
+        if self.precision == "bfloat16":
+            with torch.autocast(self.flat.device.type, dtype=torch.bfloat16):
+                q = stacked_forward(self.params, grid, ego, self.network)
+            return q.float()
         into = None
         if self.requires_grad and torch.is_grad_enabled() and grid.shape[1] == 1:
             names = [name for name, _ in layout(self.network)]

@@ -83,6 +83,8 @@ def config_hash(cfg: Config, stage: str = "train") -> str:
             values["test"]["traffic_core"] = transfer_core(cfg)
     if values.get("device", "cpu") == "cpu":  # the default: hashed as before the key existed
         values.pop("device", None)
+    if values["agent"].get("precision") == "float32":  # likewise
+        values["agent"].pop("precision")
     values["semantics"] = semantics_of(cfg)
     blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
