@@ -445,7 +445,7 @@ class BatchedThroughput:
     """One measured `train_dqn` call: K agents, each `decisions / agents` decisions after a
     warm-up lap, every one of them with its round of updates; CPU seconds by part."""
 
-    learner: str  # paper, code or paper_bf16
+    learner: str  # paper, code or BF16_LEARNER
     network: str
     agents: int
     decisions: int  # over all agents
@@ -834,13 +834,17 @@ GOALS = (  # (what, numerator, denominator, goal): issue 11, by agent-decisions 
 )
 
 
+# The batched section's name for the paper learner with agent.precision=bfloat16
+BF16_LEARNER = "paper_bf16"
+
+
 def format_precision(results: list[BatchedThroughput]) -> list[str]:
     """The bfloat16 mode beside float32 at each K both were measured at: reported apart, since
     no goal counts it (the issue's goals are float32's)."""
     rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}
     lines = []
     for (learner, k), rate in rates.items():
-        if learner != "paper_bf16" or ("paper", k) not in rates:
+        if learner != BF16_LEARNER or ("paper", k) not in rates:
             continue
         lines.append(
             f"  K={k}: {rate:.1f} agent-decisions per CPU-second, {rate / rates['paper', k]:.2f}x"

@@ -76,7 +76,7 @@ def run(c: BenchConfig, out=print) -> None:
     sections = (
         ("paper", c.batched_decisions),
         ("code", c.code_decisions),
-        ("paper_bf16", c.batched_decisions),
+        (bench.BF16_LEARNER, c.batched_decisions),
     )
     for name, decisions in sections:
         runs = [
@@ -100,7 +100,7 @@ def learner_configs(c: BenchConfig) -> dict[str, Config]:
     for name, agent, extra in (
         ("paper", "dqn_paper", []),
         ("code", "original_code", []),
-        ("paper_bf16", "dqn_paper", ["agent.precision=bfloat16"]),
+        (bench.BF16_LEARNER, "dqn_paper", ["agent.precision=bfloat16"]),
     ):
         overrides = [f"agent={agent}", f"threads={c.train_threads}", "progress=false", *extra]
         cfg = to_config(compose_config("config", overrides))
