@@ -303,3 +303,58 @@ def test_the_baselines_in_a_world_change_no_claim_and_no_row(data):
     more = RunData(pd.concat(runs, ignore_index=True), pd.concat(eps, ignore_index=True), "x")
     pd.testing.assert_frame_equal(claims.claims_matrix(more, worlds, EXPERIMENTS, BOOT), before)
     pd.testing.assert_frame_equal(claims.world_table(more, worlds, EXPERIMENTS, BOOT), table)
+
+
+def test_a_world_whose_options_act_only_through_the_filter_stands_on_the_defaults_dqn_runs(
+    tmp_path,
+):
+    """gap_rule's world for DQN (filter off) is the default world bit for bit, and its runs hash
+    as the default's, so the sweep never makes its own: the table shows the default's runs,
+    marked, without a difference. A world with any other option gets no such stand-in."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("lcbench", artifact_location=(tmp_path / "art").as_uri())
+    base = {"env.rules.check": "trajectory", "env.traffic_density": 10.0}
+    base["env.reward_overrides"] = {}
+    worlds = {
+        "default": {},
+        "gapped": {"env.rules.check": "gap"},
+        "charged": {"env.reward_overrides.charge_vetoed_requests": True},
+        "dense": {"env.rules.check": "gap", "env.traffic_density": 20.0},
+    }
+    for world, options in worlds.items():
+        for method in ("dqn", "rule_dqn") if world == "default" else ("rule_dqn",):
+            for s in SEEDS:
+                params = {**base, **options, "seed": s, "world_name": world}
+                if "env.reward_overrides.charge_vetoed_requests" in options:
+                    del params["env.reward_overrides"]  # a non-empty mapping is flattened
+                speed = 40.0 + s if method == "dqn" else 30.0
+                log(
+                    client,
+                    exp,
+                    world=world,
+                    experiment="paper_table" if world == "default" else "one_at_a_time",
+                    method=method,
+                    seed=s,
+                    stage="test",
+                    metrics=episodes(speed, 5.0, 0),
+                    params=params,
+                )
+    data = load_runs(uri, progress=False)
+    assert claims.world_options(data, "dense", "default", EXPERIMENTS) == {
+        "env.rules.check",
+        "env.traffic_density",
+    }
+    table = claims.world_table(data, list(worlds), EXPERIMENTS, BOOT)
+    by = {(r["world"], r["method"]): r for r in table.to_dict("records")}
+    for world in ("gapped", "charged"):
+        dqn = by[(world, "dqn")]
+        assert dqn["runs_of"] == "default" and dqn["n_seeds"] == len(SEEDS)
+        assert dqn["avg_speed_mph"] == pytest.approx(by[("default", "dqn")]["avg_speed_mph"])
+        assert by[(world, "rule_dqn")]["runs_of"] == world
+    assert by[("dense", "dqn")]["n_seeds"] == 0 and by[("dense", "dqn")]["runs_of"] == "dense"
+    assert not claims.stands_in(data, "gapped", "rule_dqn", EXPERIMENTS)
+    _, rows = claims.world_display(table)
+    shown = {(r[0], r[1]): r for r in rows}
+    assert "default's runs" in shown[("gapped", "DQN")][2]
+    assert "Δ" not in shown[("gapped", "DQN")][3] and "Δ" in shown[("gapped", "Rule-based DQN")][3]

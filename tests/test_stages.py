@@ -64,3 +64,18 @@ def test_a_run_of_other_semantics_is_not_reused(store, monkeypatch):
     monkeypatch.setattr(semantics, "LEARNER", semantics.LEARNER + 1)
     result = train_stage(cfg, client, exp_id, labels, progress=False)
     assert result.status == "finished" and result.run_id != old.run_id
+
+
+def test_a_dqn_run_of_a_world_of_filter_only_options_is_the_default_worlds_run(store):
+    """world=gap_rule for DQN: trained once, under the default world's label; the gap rule's
+    run is found, not computed again. With the filter on, the gap rule is a run of its own."""
+    client, exp_id = store
+    cfg = small()
+    first = train_stage(cfg, client, exp_id, tracking.run_labels(cfg), progress=False)
+    gap = small()
+    gap.world_name, gap.experiment_name, gap.env.rules.check = "gap_rule", "one_at_a_time", "gap"
+    again = train_stage(gap, client, exp_id, tracking.run_labels(gap), progress=False)
+    assert first.status == "finished" and (again.status, again.run_id) == ("skipped", first.run_id)
+    gap.method.name, gap.env.rules.enabled = "rule_dqn", True
+    own = train_stage(gap, client, exp_id, tracking.run_labels(gap), progress=False)
+    assert own.status == "finished" and own.run_id != first.run_id

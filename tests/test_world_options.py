@@ -6,10 +6,16 @@ Expectations are worked out here from the code's rules, never read back from the
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 from scenes import DT, KEEP, LEFT, RIGHT, Recorder, make, scene
 
+from lcbench import tracking
+from lcbench.config import Config
+from lcbench.env import LaneChangeEnv
+from lcbench.env.config import FILTER_ONLY_KEYS
 from lcbench.env.ego import code_leader
 from lcbench.errors import ConfigError
 
@@ -231,3 +237,62 @@ def test_the_options_defaults_are_todays_world():
     p = env.params
     assert p.ego_speed_rule == "lcbench" and p.traffic_sees_ego and not p.struck_cars_stay
     assert p.collision_shape == "polygon" and p.rules.check == "trajectory"
+
+
+# --------------------------------------------------------------------------- filter-only keys
+FILTER_SETTINGS = {
+    "rules": {"check": "both", "threshold_m": 30.0, "horizon_steps": 20, "gap_ahead_m": 80.0},
+    "reward_overrides": {"charge_vetoed_requests": True},
+}
+
+
+def lap_record(enabled: bool, **config) -> list:
+    """Every step's observation, reward and info of a seeded lap under seeded random requests."""
+    rules = {**config.pop("rules", {}), "enabled": enabled}
+    env = LaneChangeEnv(config={"lap_length_m": 1500.0, "rules": rules, **config})
+    obs, _ = env.reset(seed=3)
+    actions = np.random.default_rng(3).integers(0, 3, size=400)
+    record = [obs]
+    for action in actions:
+        obs, reward, terminated, truncated, info = env.step(int(action))
+        record.append((obs, reward, sorted(info.items(), key=lambda kv: kv[0])))
+        if terminated or truncated:
+            break
+    return record
+
+
+def same(a, b) -> bool:
+    return pickle.dumps(a) == pickle.dumps(b)
+
+
+def test_the_filter_only_keys_cannot_change_a_lap_with_the_filter_off():
+    """FILTER_ONLY_KEYS is why a DQN run in gap_rule's or charge_vetoed's world hashes as the
+    default world's (acting_values): with the filter off they leave a lap bit for bit as it is;
+    with it on, the same settings change it (so the lap does request vetoed changes)."""
+    assert {f"rules.{k}" for k in FILTER_SETTINGS["rules"]} <= set(FILTER_ONLY_KEYS)
+    assert same(lap_record(False), lap_record(False, **FILTER_SETTINGS))
+    assert not same(lap_record(True), lap_record(True, **FILTER_SETTINGS))
+
+
+def test_a_config_that_differs_only_in_filter_only_keys_is_the_same_run_with_the_filter_off():
+    def hashes(method: str, **env) -> tuple[str, str]:
+        cfg = Config()
+        cfg.method.name = method
+        cfg.env.rules.enabled = method == "rule_dqn"
+        for key, value in env.items():
+            group, name = key.split(".")
+            if group == "rules":
+                setattr(cfg.env.rules, name, value)
+            else:
+                cfg.env.reward_overrides[name] = value
+        return tracking.config_hash(cfg), tracking.config_hash(cfg, "test")
+
+    for key, value in [
+        ("rules.check", "gap"),
+        ("rules.gap_behind_m", 10.0),
+        ("rules.threshold_m", 3.0),
+        ("reward_overrides.charge_vetoed_requests", True),
+    ]:
+        assert hashes("dqn", **{key: value}) == hashes("dqn"), key
+        assert hashes("rule_dqn", **{key: value}) != hashes("rule_dqn"), key
+    assert hashes("dqn", **{"reward_overrides.r_co": -20.0}) != hashes("dqn")

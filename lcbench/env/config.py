@@ -118,6 +118,31 @@ class EnvConfig:
         return dataclasses.asdict(self)
 
 
+FILTER_ONLY_KEYS = (
+    *(f"rules.{f.name}" for f in dataclasses.fields(RulesConfig) if f.name != "enabled"),
+    "reward_overrides.charge_vetoed_requests",
+)
+"""The keys that act only through the rule filter: its own settings and the charge for a
+request it vetoes. With the filter off nothing is vetoed, so they cannot change a lap."""
+
+
+def acting_values(env: dict[str, Any]) -> dict[str, Any]:
+    """`env` (an `EnvConfig.as_dict()`) as it acts: with the rule filter off, every
+    FILTER_ONLY_KEYS value at its default (an override dropped), so that a config differing
+    from another only there is, by its hash, the same run."""
+    if env["rules"]["enabled"]:
+        return env
+    out = {**env, "rules": dict(env["rules"]), "reward_overrides": dict(env["reward_overrides"])}
+    defaults = RulesConfig()
+    for key in FILTER_ONLY_KEYS:
+        group, name = key.split(".")
+        if group == "rules":
+            out["rules"][name] = getattr(defaults, name)
+        else:
+            out[group].pop(name, None)
+    return out
+
+
 def vehicles_count(cfg: EnvConfig) -> int:
     """Traffic cars kept in the window: density x lanes x window length."""
     low, high = cfg.traffic_window_m

@@ -380,7 +380,10 @@ def _worlds_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
         f"From the default world, each world switches one option on. Cell: mean over seeds [{pct} "
         "bootstrap interval]; Δ: the difference to the same method in the default world, paired "
         f"by seed [{pct} interval]. Source: FINISHED test runs in "
-        f"{', '.join(cfg.claims_experiments)}.",
+        f"{', '.join(cfg.claims_experiments)}. Where a world's options act only through the "
+        "rule filter and a method runs without it, its runs are the default world's: they "
+        "would be bit for bit the same and hash the same, so the sweep does not compute them "
+        "again.",
         "",
         to_markdown(header, rows),
     ]

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from lcbench.env.config import FILTER_ONLY_KEYS
 from lcbench.names import METHOD_LABELS
 from lcbench.report.bootstrap import NO_INTERVAL, Interval, bootstrap_ci
 from lcbench.report.data import RunData
@@ -91,8 +92,51 @@ def verdict(iv: Interval, claim: Claim) -> str:
     return UNRESOLVED
 
 
-def world_test_runs(data: RunData, world: str, experiments: list[str]) -> pd.DataFrame:
-    return data.select("test", world=world, experiment=experiments)
+FILTER_ONLY_PARAMS = frozenset(f"env.{key}" for key in FILTER_ONLY_KEYS)
+
+
+def world_options(data: RunData, world: str, reference: str, experiments: list[str]) -> set[str]:
+    """The params that set `world`'s test runs apart from the `reference` world's runs of the
+    same method and seed."""
+    own = data.select("test", world=world, experiment=experiments)
+    ref = data.select("test", world=reference, experiment=experiments)
+    pairs = own.merge(ref, on=["method", "seed"], suffixes=("", "_ref"))
+    keys: set[str] = set()
+    for a, b in zip(pairs["options"], pairs["options_ref"], strict=True):
+        keys |= {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
+    return keys
+
+
+def stands_in(
+    data: RunData, world: str, method: str, experiments: list[str], reference: str = "default"
+) -> bool:
+    """Whether the `reference` world's runs of `method` are `world`'s own: the method runs with
+    the rule filter off and the world's options act only through the filter (FILTER_ONLY_KEYS),
+    so its runs would be the reference's bit for bit; they hash the same (acting_values), and
+    the sweep finds the reference's runs instead of computing them again."""
+    if world == reference:
+        return False
+    ref = data.select("test", world=reference, experiment=experiments, method=method)
+    if ref.empty or (ref["rules"] != "off").any():
+        return False
+    options = world_options(data, world, reference, experiments)
+    return bool(options) and options <= FILTER_ONLY_PARAMS
+
+
+def world_test_runs(
+    data: RunData, world: str, experiments: list[str], reference: str = "default"
+) -> pd.DataFrame:
+    """The world's test runs; for a method with none of its own that the world cannot affect
+    (`stands_in`), the reference world's."""
+    own = data.select("test", world=world, experiment=experiments)
+    ref = data.select("test", world=reference, experiment=experiments)
+    missing = [m for m in ref["method"].drop_duplicates() if m not in set(own["method"])]
+    borrowed = [
+        ref[ref["method"] == method]
+        for method in missing
+        if stands_in(data, world, method, experiments, reference)
+    ]
+    return pd.concat([own, *borrowed], ignore_index=True) if borrowed else own
 
 
 def _by_seed(stats: pd.DataFrame, method: str, metric: str) -> pd.Series:
@@ -244,10 +288,12 @@ def world_table(
     ref = per_run_stats(data, world_test_runs(data, reference, experiments))
     rows = []
     for world in worlds:
-        stats = per_run_stats(data, world_test_runs(data, world, experiments))
+        stats = per_run_stats(data, world_test_runs(data, world, experiments, reference))
+        own = set(data.select("test", world=world, experiment=experiments)["method"])
         for method in methods:
             sub = stats[stats["method"] == method]
             row = {"world": world, "method": method, "n_seeds": int(sub["seed"].nunique())}
+            row["runs_of"] = world if method in own or sub.empty else reference
             row["seeds"] = ",".join(str(s) for s in sorted(sub["seed"].dropna().astype(int)))
             for m in ABLATION_METRICS:
                 iv = bootstrap_ci(sub[m.key].to_numpy(float), **boot.kwargs())
@@ -267,11 +313,15 @@ def world_display(table: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     header = ["World", "Method", "Seeds", *(m.label for m in ABLATION_METRICS)]
     rows = []
     for row in table.to_dict("records"):
-        out = [row["world"], METHOD_LABELS.get(row["method"], row["method"]), str(row["n_seeds"])]
+        seeds = str(row["n_seeds"])
+        borrowed = row.get("runs_of", row["world"]) != row["world"]
+        if borrowed:  # Δ is 0 by construction
+            seeds += f" ({row['runs_of']}'s runs: the options act only through the rule filter)"
+        out = [row["world"], METHOD_LABELS.get(row["method"], row["method"]), seeds]
         for m in ABLATION_METRICS:
             text = cell(row, m)
             delta = row.get(f"{m.key}_delta")
-            if row["n_seeds"] and delta is not None and not math.isnan(delta):
+            if row["n_seeds"] and not borrowed and delta is not None and not math.isnan(delta):
                 text += f"; Δ {_signed(delta, m.digits)}"
                 lo, hi = row[f"{m.key}_delta_lo"], row[f"{m.key}_delta_hi"]
                 text += f" [{_signed(lo, m.digits)}, {_signed(hi, m.digits)}]"

@@ -57,6 +57,18 @@ PARAM_COLUMNS = (
 )
 
 
+def run_options(params: dict[str, str]) -> dict[str, str]:
+    """A run's params that say what it computes: all but its bookkeeping (identity.NOT_HASHED),
+    its seed and empty mappings, so that two runs' options differ where their worlds do."""
+    return {
+        k: v
+        for k, v in params.items()
+        if k != "seed"
+        and v != "{}"
+        and not any(k == n or k.startswith(f"{n}.") for n in tracking.NOT_HASHED)
+    }
+
+
 def current_semantics(method: str | None) -> str:
     """The semantics tag a run of this method made by today's code carries."""
     versions = {"env": semantics.ENV}
@@ -219,12 +231,13 @@ def load_runs(
                 }
                 for name in PARAM_COLUMNS:
                     row[name] = run.data.params.get(name)
+                row["options"] = run_options(run.data.params)
                 for key in SUMMARY_METRICS:
                     row[key] = run.data.metrics.get(key)
                 row.update(_train_cost(client, run) if stage == "train" else _test_cost(run))
                 rows.append(row)
     cols = ["run_id", "experiment_id", "start_time", "run_name", *TAGS, "semantics", "versions"]
-    cols += [*PARAM_COLUMNS, *SUMMARY_METRICS, *PERF_COLUMNS]
+    cols += [*PARAM_COLUMNS, "options", *SUMMARY_METRICS, *PERF_COLUMNS]
     runs = pd.DataFrame(rows, columns=cols)
     if not runs.empty and not any_semantics:
         stale = runs["semantics"] != runs["method"].map(current_semantics)

@@ -10,6 +10,7 @@ from importlib import metadata
 
 from lcbench import semantics
 from lcbench.config import Config, transfer_core
+from lcbench.env.config import acting_values
 from lcbench.names import (
     GIT_COMMIT_TAG,
     GIT_DIRTY_TAG,
@@ -71,7 +72,8 @@ def semantics_of(cfg: Config) -> dict[str, int]:
 def config_hash(cfg: Config, stage: str = "train") -> str:
     """Hash of what determines a run's results: the config's computing keys and the semantics
     versions of the code; the test stage also hashes the `test` keys (`traffic_core` only for a
-    transfer test: a test in the training core hashes as before the key existed)."""
+    transfer test: a test in the training core hashes as before the key existed). The rule
+    filter's own keys go in at their defaults when it is off (`acting_values`)."""
     values = as_dict(cfg)
     test = values["test"]
     for key in NOT_HASHED:
@@ -85,6 +87,7 @@ def config_hash(cfg: Config, stage: str = "train") -> str:
         values.pop("device", None)
     if values["agent"].get("precision") == "float32":  # likewise
         values["agent"].pop("precision")
+    values["env"] = acting_values(values["env"])  # options that cannot act are not hashed
     values["semantics"] = semantics_of(cfg)
     blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
