@@ -328,6 +328,8 @@ def test_a_world_whose_options_act_only_through_the_filter_stands_on_the_default
                 params = {**base, **options, "seed": s, "world_name": world}
                 if "env.reward_overrides.charge_vetoed_requests" in options:
                     del params["env.reward_overrides"]  # a non-empty mapping is flattened
+                if world != "default":  # a key newer than the default world's runs, at its default
+                    params["agent.precision"] = "float32"
                 speed = 40.0 + s if method == "dqn" else 30.0
                 log(
                     client,

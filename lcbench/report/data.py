@@ -7,6 +7,7 @@ still in progress or a crash, and its partial numbers must not enter the table.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ from mlflow.tracking import MlflowClient
 from tqdm.auto import tqdm
 
 from lcbench import semantics, tracking
+from lcbench.config import Config
 from lcbench.names import (
     EPISODE_METRICS,
     LEARNING_METHODS,
@@ -59,14 +61,19 @@ PARAM_COLUMNS = (
 
 def run_options(params: dict[str, str]) -> dict[str, str]:
     """A run's params that say what it computes: all but its bookkeeping (identity.NOT_HASHED),
-    its seed and empty mappings, so that two runs' options differ where their worlds do."""
+    its seed and empty mappings, so that two runs' options differ where their worlds do. A key
+    a run does not have (it ran before the key existed) is today's default, which computes what
+    the run did (a new key hashes as before it existed, or the semantics version moves)."""
     return {
         k: v
-        for k, v in params.items()
+        for k, v in {**_DEFAULT_PARAMS, **params}.items()
         if k != "seed"
         and v != "{}"
         and not any(k == n or k.startswith(f"{n}.") for n in tracking.NOT_HASHED)
     }
+
+
+_DEFAULT_PARAMS = tracking.flatten(dataclasses.asdict(Config()))
 
 
 def current_semantics(method: str | None) -> str:
