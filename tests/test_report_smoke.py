@@ -129,10 +129,8 @@ def _archive_round_trip(tmp_path, uri, out):
         fresh,
     )
     for name in ("paper_table.csv", "paper_table_per_seed.csv", "ablation_table.csv"):
-        original, imported = (out / name).read_text(), (report / name).read_text()
-        if name == "paper_table_per_seed.csv":  # run ids differ: compare all but that column
-            original, imported = _without_run_ids(original), _without_run_ids(imported)
-        assert imported == original, name
+        # the same bytes, run ids too: a rebuilt store names each run by the id it was made with
+        assert (report / name).read_text() == (out / name).read_text(), name
     assert (report / "figures" / "test_lap.gif").read_bytes() == (
         out / "figures" / "test_lap.gif"
     ).read_bytes()
@@ -152,8 +150,3 @@ def _archive_round_trip(tmp_path, uri, out):
     )
     assert "already finished; skipped" in proc.stderr + proc.stdout
     assert len(client.search_runs([exp_id])) == before
-
-
-def _without_run_ids(text: str) -> list:
-    rows = list(csv.DictReader(text.splitlines()))
-    return [{k: v for k, v in r.items() if k != "run_id"} for r in rows]

@@ -51,6 +51,7 @@ from lcbench.report.tables import (
     robust_table,
     to_latex,
     to_markdown,
+    with_source_ids,
 )
 from lcbench.report.transfer import (
     Direction,
@@ -639,7 +640,9 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
     files["paper_md"].write_text(_paper_markdown(cfg, ptable, comparison, pstats, robust, poi))
     ptable.to_csv(files["paper_csv"], index=False)
     poi.to_csv(files["improvement_csv"], index=False)
-    pstats.sort_values(["method", "seed"]).to_csv(files["paper_seeds_csv"], index=False)
+    with_source_ids(pstats.sort_values(["method", "seed"])).to_csv(
+        files["paper_seeds_csv"], index=False
+    )
     header, rows = paper_display(ptable)
     files["paper_tex"].write_text(
         to_latex(

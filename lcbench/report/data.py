@@ -22,6 +22,7 @@ from lcbench import semantics, tracking
 from lcbench.config import Config
 from lcbench.names import (
     EPISODE_METRICS,
+    IMPORTED_TAG,
     LEARNING_METHODS,
     MEAN_LANE_CHANGES,
     MEAN_SPEED,
@@ -239,12 +240,14 @@ def load_runs(
                 for name in PARAM_COLUMNS:
                     row[name] = run.data.params.get(name)
                 row["options"] = run_options(run.data.params)
+                # the id the run was made with: an imported run's id in the store it came from
+                row["source_run_id"] = tags.get(IMPORTED_TAG) or run.info.run_id
                 for key in SUMMARY_METRICS:
                     row[key] = run.data.metrics.get(key)
                 row.update(_train_cost(client, run) if stage == "train" else _test_cost(run))
                 rows.append(row)
     cols = ["run_id", "experiment_id", "start_time", "run_name", *TAGS, "semantics", "versions"]
-    cols += [*PARAM_COLUMNS, "options", *SUMMARY_METRICS, *PERF_COLUMNS]
+    cols += [*PARAM_COLUMNS, "options", "source_run_id", *SUMMARY_METRICS, *PERF_COLUMNS]
     runs = pd.DataFrame(rows, columns=cols)
     if not runs.empty and not any_semantics:
         stale = runs["semantics"] != runs["method"].map(current_semantics)

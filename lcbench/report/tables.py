@@ -101,17 +101,30 @@ def episode_score(ep: pd.DataFrame, key: str) -> float:
     return float(EPISODE_SCORES[key][1](inputs)) if inputs.shape[-1] else float("nan")
 
 
+def source_run_id(run: dict) -> str:
+    """The id a run was made with (data.load_runs): the same in every store it is imported
+    into, so that a report rebuilt from the archive names the runs as the original does."""
+    source = run.get("source_run_id")
+    return run["run_id"] if source is None or pd.isna(source) else source
+
+
+def with_source_ids(stats: pd.DataFrame) -> pd.DataFrame:
+    """`per_run_stats` as written out: `run_id` is the id the run was made with."""
+    return stats.assign(run_id=stats["source_run_id"]).drop(columns="source_run_id")
+
+
 def per_run_stats(data: RunData, runs: pd.DataFrame) -> pd.DataFrame:
     """One row per test run: its episodes reduced to the table's metrics.
 
     Falls back to the run's summary metrics where the per-episode history is missing.
     """
-    cols = ["run_id", "experiment", "method", "reward", "rules", "seed", "n_episodes"]
-    cols += [m.key for m in ABLATION_METRICS]
+    cols = ["run_id", "source_run_id", "experiment", "method", "reward", "rules", "seed"]
+    cols += ["n_episodes", *(m.key for m in ABLATION_METRICS)]
     rows = []
     for run in runs.to_dict("records"):
         ep = data.episodes_of([run["run_id"]])
         row = {k: run[k] for k in ("run_id", "experiment", "method", "reward", "rules", "seed")}
+        row["source_run_id"] = source_run_id(run)
         row["n_episodes"] = len(ep)
 
         for key in EPISODE_SCORES:
@@ -430,7 +443,8 @@ def per_seed_display(stats: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     order = {m: i for i, m in enumerate(METHODS)}
     ranked = stats.assign(_o=stats["method"].map(lambda m: order.get(m, len(order))))
     for row in ranked.sort_values(["_o", "seed"]).to_dict("records"):
-        out = [METHOD_LABELS.get(row["method"], row["method"]), row["run_id"], str(row["seed"])]
+        out = [METHOD_LABELS.get(row["method"], row["method"]), source_run_id(row)]
+        out.append(str(row["seed"]))
         out.append(str(row["n_episodes"]))
         out += [_fmt(row[m.key], m.digits) or "n/a" for m in METRICS]
         rows.append(out)

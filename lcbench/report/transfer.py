@@ -20,7 +20,14 @@ from lcbench.env.config import TRAFFIC_CORES
 from lcbench.names import CORE_LABELS, LEARNING_METHODS, METHOD_LABELS
 from lcbench.report.bootstrap import bootstrap_ci, paired_difference_ci
 from lcbench.report.data import RunData
-from lcbench.report.tables import METRICS, NO_RUNS, BootstrapConfig, cell, per_run_stats
+from lcbench.report.tables import (
+    METRICS,
+    NO_RUNS,
+    BootstrapConfig,
+    cell,
+    per_run_stats,
+    source_run_id,
+)
 
 SIDES = ("home", "away")  # tested in the training core, in the other one
 
@@ -101,8 +108,8 @@ def transfer_table(
                 "method": method,
                 "n_seeds": len(away),
                 "seeds": ",".join(str(int(s)) for s in away["seed"].dropna()),
-                "home_run_ids": ",".join(home["run_id"]),
-                "away_run_ids": ",".join(away["run_id"]),
+                "home_run_ids": ",".join(source_run_id(r) for r in home.to_dict("records")),
+                "away_run_ids": ",".join(source_run_id(r) for r in away.to_dict("records")),
             }
             stats = {
                 side: per_run_stats(data, runs).set_index("run_id").loc[list(runs["run_id"])]
