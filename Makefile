@@ -9,7 +9,7 @@ TORCH := torch==2.13.0
 export SDL_VIDEODRIVER := dummy
 export MPLBACKEND := Agg
 
-.PHONY: help setup test test-fast lint format bench smoke reproduce ablation report results ui server clean mutate
+.PHONY: help setup test test-fast lint format bench smoke reproduce ablation report anatomy results ui server clean mutate
 SMOKE := outputs/smoke
 # the smoke sweeps' claims, one-at-a-time, calibration and transfer sections (their worlds, at
 # toy scale; the default world's runs are the smoke experiment's, found again by smoke_claims and
@@ -88,6 +88,9 @@ results: setup  ## export the store's finished runs to results/runs (commit them
 
 report: setup  ## regenerate reports/ from what MLflow holds
 	$(PY) -m pipelines.report
+
+anatomy: setup  ## what the test collisions were: colliding test laps replayed and classified (reports/collisions.md)
+	$(PY) -m pipelines.anatomy
 
 ui: setup  ## MLflow dashboard for the project's store on http://127.0.0.1:$(PORT)
 	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port $(PORT)

@@ -1,8 +1,9 @@
 """Every structured-config schema of the entry points, registered in Hydra's ConfigStore here.
 
 `lcbench_schema` (a run, `lcbench.config.Config`), `report_schema`, `reproduce_schema`,
-`bench_schema`, `register_schema`, and the `reward` group: one option per reward variant of
-`lcbench.env.reward.REWARD_VARIANTS`, so a variant needs no YAML file of its own.
+`bench_schema`, `register_schema`, `anatomy_schema`, and the `reward` group: one option per
+reward variant of `lcbench.env.reward.REWARD_VARIANTS`, so a variant needs no YAML file of its
+own.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass, field
 
 from hydra.core.config_store import ConfigStore
 
+from lcbench.anatomy import AnatomyConfig
 from lcbench.config import Config
 from lcbench.env.reward import REWARD_VARIANTS
 from lcbench.names import REGISTERED_MODEL
@@ -85,6 +87,7 @@ def register() -> None:
     store.store(name="bench_schema", node=BenchConfig)
     store.store(name="archive_schema", node=ArchiveConfig)
     store.store(name="register_schema", node=RegisterConfig)
+    store.store(name="anatomy_schema", node=AnatomyConfig)
     for variant in REWARD_VARIANTS:
         store.store(group="reward", name=variant, package="env", node={"reward": variant})
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from tqdm import tqdm
 
@@ -15,17 +15,23 @@ def run_episodes(
     env_cfg: EnvConfig,
     make_policy: Callable[[object], Callable[[dict], int]],
     run_seed: int,
-    episodes: int,
+    episodes: int | Sequence[int],
     progress: bool = True,
+    on_reset: Callable[[object], None] | None = None,
 ) -> list[dict]:
-    """Drive `make_policy(env)` for `episodes` test laps; one metrics dict per episode."""
+    """Drive `make_policy(env)` for `episodes` test laps (a count, or which of them: a lap is
+    a function of its seed alone, so any of them can be driven again on its own); one metrics
+    dict per episode. `on_reset(env)` runs after each lap's reset (lcbench.anatomy watches)."""
     laps = LoopedLaps(env_cfg, [run_seed], "test")
     env = laps.envs[0]
     policy = make_policy(env)
     records = []
-    bar = tqdm(range(episodes), desc="test", disable=not progress, leave=False)
+    which = range(episodes) if isinstance(episodes, int) else episodes
+    bar = tqdm(which, desc="test", disable=not progress, leave=False)
     for episode in bar:
         obs, info = laps.reset(0, episode)
+        if on_reset is not None:
+            on_reset(env)
         done, total = False, 0.0
         while not done:
             obs, reward, terminated, truncated, info = env.step(policy(obs))

@@ -148,7 +148,7 @@ def lane_changes_train_test(
         _no_data(ax_tr, f"no FINISHED '{experiment}' runs in MLflow")
     fig.suptitle("Frequency of lane changes (line: mean over seeds, band: min-max over seeds)")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def lane_change_means(
@@ -216,7 +216,7 @@ def training_curves(
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle("Training curves (line: mean over seeds, band: min-max over seeds)")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def reward_ablation(
@@ -304,10 +304,10 @@ def reward_ablation(
         "over seeds"
     )
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
@@ -363,7 +363,7 @@ def claims_matrix(matrix: pd.DataFrame, path: Path, worlds: list[str], claims) -
         fontsize=10,
     )
     fig.tight_layout(rect=(0, 0.05, 1, 1))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _wrap(text: str, width: int = 24) -> str:
@@ -416,7 +416,7 @@ def world_deltas(table: pd.DataFrame, path: Path, metrics, reference: str = "def
         fontsize=11,
     )
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def calibration(table: pd.DataFrame, path: Path, methods=("keep_lane", "rules_only", "mobil")):
@@ -462,7 +462,7 @@ def calibration(table: pd.DataFrame, path: Path, methods=("keep_lane", "rules_on
         _no_data(axes[0], "no FINISHED calibration runs")
     fig.suptitle("Calibration: what the baselines reach in each traffic setting", fontsize=11)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def transfer(table: pd.DataFrame, path: Path, metrics, labels, confidence: float = 0.95) -> Path:
@@ -513,4 +513,4 @@ def transfer(table: pd.DataFrame, path: Path, metrics, labels, confidence: float
         fontsize=11,
     )
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
