@@ -26,10 +26,15 @@ CASES = [
     ("pipelines.register", [f"run_id={'0' * 32}", "model_name=a/b"], "model_name"),
     ("pipelines.register", [f"run_id={'0' * 32}"], "no MLflow store"),
     ("pipelines.register", ["--cfg"], "--cfg"),
+    ("pipelines.anatomy", ["foo=1"], "foo"),
+    ("pipelines.anatomy", ["experiments=[../x]"], "experiments"),
+    ("pipelines.anatomy", [], "no MLflow store"),
 ]
 
 
-@pytest.mark.parametrize("module, args, key", CASES, ids=[f"{m}:{a[0]}" for m, a, _ in CASES])
+@pytest.mark.parametrize(
+    "module, args, key", CASES, ids=[f"{m}:{a[0] if a else ''}" for m, a, _ in CASES]
+)
 @pytest.mark.slow
 def test_bad_input_is_one_line_naming_the_key_and_exit_2(run_pipeline, tmp_path, module, args, key):
     store = tmp_path / "mlflow.db"
