@@ -13,15 +13,22 @@ import pytest
 from lcbench import tracking
 from lcbench.agents.evaluate import run_episodes
 from lcbench.agents.policies import BASELINES
-from lcbench.anatomy import KINDS, EgoState, classify, env_config_of, replay_run, tally
-from lcbench.config import Config, validate
+from lcbench.anatomy import (
+    KINDS,
+    AnatomyConfig,
+    EgoState,
+    check_anatomy_config,
+    classify,
+    env_config_of,
+    replay_run,
+    tally,
+)
+from lcbench.config import Config, ConfigError, validate
 from lcbench.env import EnvConfig
 from lcbench.env.traffic import TrafficSnapshot, lane_of
 from lcbench.report.data import run_options
 from lcbench.stages import evaluate_stage
 from lcbench.tracking.identity import flatten
-from pipelines._common import precheck
-from pipelines.anatomy import typed
 
 pytestmark = pytest.mark.filterwarnings("ignore:(?s).*is validated against ConfigStore schema")
 
@@ -156,10 +163,9 @@ def test_the_command_writes_the_table_csv_and_figure_from_a_real_store(tmp_path,
     assert (out / "figures" / "collisions.png").stat().st_size > 0
 
 
-def test_the_command_refuses_an_unknown_method_with_exit_2(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exit_:
-        precheck(["methods=[bogus]", f"out_dir={tmp_path}"], "anatomy", typed)
-    assert exit_.value.code == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and "methods: 'bogus' is not a method" in lines[0]
-    assert not any(tmp_path.iterdir())
+def test_names_that_are_not_lcbench_s_are_refused_naming_the_key():
+    with pytest.raises(ConfigError, match="methods: 'bogus' is not a method"):
+        check_anatomy_config(AnatomyConfig(methods=["bogus"]))
+    with pytest.raises(ConfigError, match="experiments"):
+        check_anatomy_config(AnatomyConfig(experiments=["../up"]))
+    check_anatomy_config(AnatomyConfig())

@@ -27,6 +27,7 @@ CASES = [
     ("pipelines.register", [f"run_id={'0' * 32}"], "no MLflow store"),
     ("pipelines.register", ["--cfg"], "--cfg"),
     ("pipelines.anatomy", ["foo=1"], "foo"),
+    ("pipelines.anatomy", ["methods=[bogus]"], "methods"),
     ("pipelines.anatomy", ["experiments=[../x]"], "experiments"),
     ("pipelines.anatomy", [], "no MLflow store"),
 ]
