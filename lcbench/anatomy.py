@@ -142,7 +142,7 @@ class CollisionWatch:
         self.env = env.unwrapped
         self.contacts: list[Contact] = []
 
-    def __call__(self, env) -> None:
+    def attach(self) -> None:
         """After a reset: watch the lap's traffic core."""
         traffic = self.env.traffic
         if getattr(traffic, "_collision_watch", None) is self:
@@ -205,7 +205,7 @@ def replay_run(
         watch = watch or CollisionWatch(env)
         watch.contacts = []
         per_lap.append(watch.contacts)
-        watch(env)
+        watch.attach()
 
     records = run_episodes(env_cfg, make_policy, seed, episodes, progress=False, on_reset=on_reset)
     mismatch = None
@@ -338,23 +338,15 @@ def collision_anatomy(cfg: AnatomyConfig, data=None) -> list[RunAnatomy]:
 
 
 def _policy(client, run):
-    """(`env -> policy`, None) for the run's method, or (None, why not): a learned policy is its
-    train run's, which a store imported from the archive does not hold."""
+    """(`env -> policy`, None) as the test stage loads it, or (None, why not): a learned run's
+    train run may lack its policy here (a store imported from the archive holds none)."""
     from lcbench import tracking
-    from lcbench.agents.policies import BASELINES
-    from lcbench.stages.policy import greedy_policy_of
+    from lcbench.stages.policy import method_policy
 
-    if run.method in BASELINES:
-        return BASELINES[run.method], None
     try:
-        return _fixed(greedy_policy_of(client, run.train_run_id)), None
+        return method_policy(run.method, int(run.seed), client, run.train_run_id), None
     except tracking.TrackingError as exc:
         return None, f"its train run's policy is not in this store ({first_line(exc)})"
-
-
-def _fixed(policy):
-    """A learned policy as the test stage's `env -> policy`: the same for every env."""
-    return lambda env: policy
 
 
 def anatomy_table(entries: Sequence[RunAnatomy]) -> list[dict]:

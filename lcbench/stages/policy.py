@@ -48,12 +48,18 @@ def greedy_policy_of(client: MlflowClient, run_id: str) -> Policy:
 
 def policy_factory(cfg: Config, client: MlflowClient, train_run_id: str | None) -> PolicyFactory:
     """`env -> policy` for the method; a learned one is loaded from its train run."""
-    name = cfg.method.name
+    return method_policy(cfg.method.name, cfg.seed, client, train_run_id)
+
+
+def method_policy(
+    name: str, seed: int, client: MlflowClient, train_run_id: str | None
+) -> PolicyFactory:
+    """`policy_factory` by the method's name (and the seed its refusal names)."""
     if name not in LEARNING_METHODS:
         return BASELINES[name]
     if train_run_id is None:
         raise tracking.TrackingError(
-            f"no finished train run for method={name} seed={cfg.seed} with this config;"
+            f"no finished train run for method={name} seed={seed} with this config;"
             " run pipelines.train first or set test.train_run_id"
         )
     policy = greedy_policy_of(client, train_run_id)
