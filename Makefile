@@ -73,6 +73,10 @@ reproduce: setup  ## import results/runs, every experiment (paper table, calibra
 ablation: setup  ## only the reward-function ablation sweep, then the report
 	$(PY) -m pipelines.reproduce experiments=[reward_ablation]
 
+.PHONY: precision
+precision: setup  ## only the bfloat16-against-float32 sweep (experiment precision), then the report
+	$(PY) -m pipelines.reproduce experiments=[precision]
+
 .PHONY: hpo
 hpo: setup  ## Optuna search of DQN's and rule-based DQN's lr, gamma, target copy, batch (resumes)
 	$(PY) -m pipelines.train --multirun experiment=hpo_dqn

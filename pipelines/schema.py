@@ -34,6 +34,7 @@ class ReproduceConfig:
             "claims",
             "transfer",
             "reward_ablation",
+            "precision",
             "claims_code",
         ]
     )

@@ -92,6 +92,7 @@ def test_experiments_compose_with_their_sweeps():
         "smoke_calibration",
         "transfer",
         "smoke_transfer",
+        "precision",
     ):
         with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
             cfg = compose("config", overrides=[f"experiment={name}"], return_hydra_config=True)

@@ -460,7 +460,7 @@ def test_compute_table_sums_what_the_runs_logged(report):
 
 def test_html_is_self_contained(report):
     page = (report.out_dir / "index.html").read_text()
-    assert page.count("data:image/png;base64,") == 7  # the transfer figure the seventh
+    assert page.count("data:image/png;base64,") == 8  # precision and transfer the last two
     assert "data:image/gif;base64," in page
     assert "<script" not in page and "<link" not in page and 'src="http' not in page
     assert "Does rule-based DQN beat DQN?" in page

@@ -360,3 +360,53 @@ def test_a_world_whose_options_act_only_through_the_filter_stands_on_the_default
     shown = {(r[0], r[1]): r for r in rows}
     assert "default's runs" in shown[("gapped", "DQN")][2]
     assert "Δ" not in shown[("gapped", "DQN")][3] and "Δ" in shown[("gapped", "Rule-based DQN")][3]
+
+
+def test_the_precision_section_pairs_bfloat16_runs_with_the_default_worlds_float32(tmp_path):
+    """bfloat16's runs (experiment precision) stand beside the paper table's float32 runs of the
+    same method and seed: their paired difference, and no effect on the paper table."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("lcbench", artifact_location=(tmp_path / "art").as_uri())
+    for world, experiment in (("default", "paper_table"), ("bfloat16", "precision")):
+        for method in ("dqn", "rule_dqn"):
+            if (world, method) == ("bfloat16", "rule_dqn"):
+                continue  # not run yet: its row says so
+            for s in SEEDS:
+                faster = 1.5 if world == "bfloat16" else 0.0
+                crashes = 2 if world == "bfloat16" and s == 0 else 0
+                log(
+                    client,
+                    exp,
+                    world=world,
+                    experiment=experiment,
+                    method=method,
+                    seed=s,
+                    stage="test",
+                    metrics=episodes(40.0 + s + faster, 10.0 + s, crashes),
+                    params={"agent.precision": "bfloat16"} if world == "bfloat16" else None,
+                )
+    cfg = ReportConfig(
+        tracking_uri=uri,
+        out_dir=str(tmp_path / "report"),
+        progress=False,
+        bootstrap=BOOT,
+        gif=GifConfig(enabled=False),
+        log_to_mlflow=False,
+    )
+    result = build_report(cfg)
+    by = {(r["world"], r["method"]): r for r in result.precision.to_dict("records")}
+    dqn = by[("bfloat16", "dqn")]
+    assert dqn["n_seeds"] == len(SEEDS) and dqn["runs_of"] == "bfloat16"
+    assert dqn["avg_speed_mph_delta"] == pytest.approx(1.5)
+    assert dqn["safety_rate_delta"] == pytest.approx(-0.2 / len(SEEDS))
+    assert dqn["lane_changes_delta"] == pytest.approx(0.0)
+    assert by[("bfloat16", "rule_dqn")]["n_seeds"] == 0
+    paper = result.paper.set_index("method")
+    assert paper.loc["dqn", "n_seeds"] == len(SEEDS)
+    assert paper.loc["dqn", "avg_speed_mph"] == pytest.approx(40.0 + np.mean(SEEDS))
+    md = (result.out_dir / "precision.md").read_text()
+    assert "| bfloat16 | DQN | 4 |" in md and "Δ +1.5 [+1.5, +1.5]" in md
+    assert "| bfloat16 | Rule-based DQN | 0 | no runs" in md
+    assert result.files["precision_png"].exists()
+    assert "Precision: bfloat16 against float32" in (result.out_dir / "index.html").read_text()

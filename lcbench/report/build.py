@@ -121,6 +121,10 @@ class ReportConfig:
             "keras_network",
         ]
     )
+    # The bfloat16 speed mode against float32: these worlds' runs in these experiments (or
+    # claims_experiments), each paired by seed with the default world's (float32) runs.
+    precision_experiments: list[str] = field(default_factory=lambda: ["precision"])
+    precision_worlds: list[str] = field(default_factory=lambda: ["bfloat16"])
     calibration_experiment: str = "calibration"
     # Transfer between simulators: '<training world>:<test core>' pairs, found in these
     # experiments (each paired with the same train run's test in its own traffic, there or in
@@ -161,6 +165,8 @@ def check_report_config(cfg: ReportConfig) -> None:
         "claims_experiments": cfg.claims_experiments,
         "claims_worlds": cfg.claims_worlds,
         "one_at_a_time_worlds": cfg.one_at_a_time_worlds,
+        "precision_experiments": cfg.precision_experiments,
+        "precision_worlds": cfg.precision_worlds,
         "calibration_experiment": [cfg.calibration_experiment],
         "transfer_experiments": cfg.transfer_experiments,
     }
@@ -210,6 +216,7 @@ class ReportResult:
     matrix: pd.DataFrame
     worlds: pd.DataFrame
     calibration: pd.DataFrame
+    precision: pd.DataFrame | None = None  # per precision world and method (claims.world_table)
     transfer: pd.DataFrame | None = None  # per direction and method (report.transfer)
     robust: pd.DataFrame | None = None  # IQM per method and metric (tables.robust_table)
     improvement: pd.DataFrame | None = None  # P(rule-based DQN better than DQN) per metric
@@ -228,12 +235,15 @@ FILES = {
     "claims_csv": "claims_matrix.csv",
     "worlds_md": "one_at_a_time.md",
     "worlds_csv": "one_at_a_time.csv",
+    "precision_md": "precision.md",
+    "precision_csv": "precision.csv",
     "calibration_md": "calibration.md",
     "calibration_csv": "calibration.csv",
     "transfer_md": "transfer.md",
     "transfer_csv": "transfer.csv",
     "claims_png": "figures/claims_matrix.png",
     "worlds_png": "figures/one_at_a_time.png",
+    "precision_png": "figures/precision.png",
     "calibration_png": "figures/calibration.png",
     "transfer_png": "figures/transfer.png",
     "lane_changes_png": "figures/lane_changes_train_test.png",
@@ -391,6 +401,29 @@ def _worlds_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+PRECISION_INTRO = (
+    "`agent.precision=bfloat16` runs the network's matrix products in bfloat16 (parameters, "
+    "Adam, the loss and the test stage stay float32), an optional speed mode that the reference "
+    "runs never use. Rows: DQN and rule-based DQN trained in bfloat16 and tested as usual. Cell: "
+    "mean over seeds [{pct} bootstrap interval]; Δ: bfloat16 minus the same method and seed "
+    "in float32 (the default world's runs), [{pct} interval]. An interval that holds 0 means "
+    "these seeds cannot tell the two precisions apart."
+)
+
+
+def _precision_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
+    header, rows = world_display(table)
+    where = ", ".join(cfg.precision_experiments + cfg.claims_experiments)
+    lines = ["# Precision: does bfloat16 learn as well as float32?", ""]
+    lines += [PRECISION_INTRO.format(pct=f"{cfg.bootstrap.confidence:.0%}"), ""]
+    lines += [f"Source: FINISHED test runs in {where}.", "", to_markdown(header, rows)]
+    precise = table[table["world"].isin(cfg.precision_worlds)] if len(table) else table
+    if not len(precise) or not (precise["n_seeds"] > 0).any():
+        runs = ", ".join(cfg.precision_experiments)
+        lines.append(f"No FINISHED bfloat16 test runs in {runs} yet: its rows are 'no runs'.")
+    return "\n".join(lines) + "\n"
+
+
 TRANSFER_INTRO = (
     "Policies trained in one traffic model and tested (greedy, the same test-lap seeds) in the "
     "other: rows give the simulator a policy trained in and the one it is tested in. Each cell: "
@@ -515,6 +548,12 @@ def _html(
     header, rows = world_display(extra["worlds"])
     s.table(header, rows, text_cols=(0, 1))
     s.image(files["worlds_png"], "Each option alone: difference to the default world")
+    sections.append(s)
+    s = Section("Precision: bfloat16 against float32")
+    s.text(PRECISION_INTRO.format(pct=pct))
+    header, rows = world_display(extra["precision"])
+    s.table(header, rows, text_cols=(0, 1))
+    s.image(files["precision_png"], "bfloat16 minus float32, paired by seed")
     sections.append(s)
     s = Section("Transfer between simulators")
     s.text(TRANSFER_INTRO.format(pct=pct))
@@ -670,7 +709,22 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
     worlds = world_table(data, cfg.one_at_a_time_worlds, cfg.claims_experiments, boot)
     files["worlds_md"].write_text(_worlds_markdown(cfg, worlds))
     worlds.to_csv(files["worlds_csv"], index=False)
-    figures.world_deltas(worlds, files["worlds_png"], ABLATION_METRICS)
+    figures.world_deltas(worlds, files["worlds_png"], ABLATION_METRICS, confidence=boot.confidence)
+    precision = world_table(
+        data,
+        ["default", *cfg.precision_worlds],
+        cfg.precision_experiments + cfg.claims_experiments,
+        boot,
+    )
+    files["precision_md"].write_text(_precision_markdown(cfg, precision))
+    precision.to_csv(files["precision_csv"], index=False)
+    figures.world_deltas(
+        precision,
+        files["precision_png"],
+        ABLATION_METRICS,
+        title="bfloat16",
+        confidence=boot.confidence,
+    )
     calibration = calibration_table(data, cfg.calibration_experiment)
     files["calibration_md"].write_text(_calibration_markdown(cfg, calibration))
     calibration.to_csv(files["calibration_csv"], index=False)
@@ -685,6 +739,7 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
         transfer, files["transfer_png"], METRICS, direction_label, confidence=boot.confidence
     )
     extra = {"matrix": matrix, "worlds": worlds, "calibration": calibration}
+    extra["precision"] = precision
     extra["transfer"] = transfer
     extra |= {"robust": robust, "improvement": poi}
 

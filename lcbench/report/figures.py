@@ -377,7 +377,14 @@ def _wrap(text: str, width: int = 24) -> str:
     return "\n".join([*lines, line])
 
 
-def world_deltas(table: pd.DataFrame, path: Path, metrics, reference: str = "default") -> Path:
+def world_deltas(
+    table: pd.DataFrame,
+    path: Path,
+    metrics,
+    reference: str = "default",
+    title: str = "Each option alone",
+    confidence: float = 0.95,
+) -> Path:
     """Per metric, each world's paired difference to the reference world, per method, with
     its bootstrap interval: what each option moves on its own."""
     worlds = [w for w in dict.fromkeys(table["world"]) if w != reference] if len(table) else []
@@ -411,8 +418,8 @@ def world_deltas(table: pd.DataFrame, path: Path, metrics, reference: str = "def
     else:
         _no_data(axes[0], "no FINISHED runs of these worlds")
     fig.suptitle(
-        f"Each option alone: difference to the {reference} world, paired by seed "
-        "(point: mean, bar: 95% bootstrap interval)",
+        f"{title}: difference to the {reference} world, paired by seed "
+        f"(point: mean, bar: {confidence:.0%} bootstrap interval)",
         fontsize=11,
     )
     fig.tight_layout()
