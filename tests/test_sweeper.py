@@ -47,6 +47,7 @@ def test_reproduce_keeps_every_core_busy():
     assert seeds_per_job("paper_table", 2) == 5
     assert seeds_per_job("paper_table", 4) == 3  # 10 runs over 4 cores: 4 jobs of <= 3 seeds
     assert seeds_per_job("reward_ablation", 2) == 3  # 12 configurations: all 3 seeds each
+    assert seeds_per_job("precision", 2) == 5  # bfloat16's two methods: one job of 5 each
 
 
 def _sweep(tmp_path, name: str, *extra: str) -> MlflowClient:
