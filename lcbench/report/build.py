@@ -411,16 +411,24 @@ PRECISION_INTRO = (
 )
 
 
+def _no_precision_runs(cfg: ReportConfig, table: pd.DataFrame) -> str | None:
+    """The line saying the precision worlds have no runs yet, or None when they have some."""
+    precise = table[table["world"].isin(cfg.precision_worlds)] if len(table) else table
+    if len(precise) and (precise["n_seeds"] > 0).any():
+        return None
+    worlds, runs = ", ".join(cfg.precision_worlds), ", ".join(cfg.precision_experiments)
+    return f"No FINISHED {worlds} test runs in {runs} yet: their rows are 'no runs'."
+
+
 def _precision_markdown(cfg: ReportConfig, table: pd.DataFrame) -> str:
     header, rows = world_display(table)
     where = ", ".join(cfg.precision_experiments + cfg.claims_experiments)
     lines = ["# Precision: does bfloat16 learn as well as float32?", ""]
     lines += [PRECISION_INTRO.format(pct=f"{cfg.bootstrap.confidence:.0%}"), ""]
     lines += [f"Source: FINISHED test runs in {where}.", "", to_markdown(header, rows)]
-    precise = table[table["world"].isin(cfg.precision_worlds)] if len(table) else table
-    if not len(precise) or not (precise["n_seeds"] > 0).any():
-        runs = ", ".join(cfg.precision_experiments)
-        lines.append(f"No FINISHED bfloat16 test runs in {runs} yet: its rows are 'no runs'.")
+    missing = _no_precision_runs(cfg, table)
+    if missing:
+        lines.append(missing)
     return "\n".join(lines) + "\n"
 
 
@@ -553,6 +561,9 @@ def _html(
     s.text(PRECISION_INTRO.format(pct=pct))
     header, rows = world_display(extra["precision"])
     s.table(header, rows, text_cols=(0, 1))
+    missing = _no_precision_runs(cfg, extra["precision"])
+    if missing:
+        s.text(missing, "warn")
     s.image(files["precision_png"], "bfloat16 minus float32, paired by seed")
     sections.append(s)
     s = Section("Transfer between simulators")
@@ -722,7 +733,7 @@ def _build_report(cfg: ReportConfig, out: Path) -> ReportResult:
         precision,
         files["precision_png"],
         ABLATION_METRICS,
-        title="bfloat16",
+        title=", ".join(cfg.precision_worlds),
         confidence=boot.confidence,
     )
     calibration = calibration_table(data, cfg.calibration_experiment)
