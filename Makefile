@@ -94,7 +94,7 @@ report: setup  ## regenerate reports/ from what MLflow holds
 	$(PY) -m pipelines.report
 
 anatomy: setup  ## what the test collisions were: colliding test laps replayed and classified (reports/collisions.md)
-	$(PY) -m pipelines.anatomy
+	$(PY) -m pipelines.anatomy $(if $(wildcard reports/collisions.csv),earlier=reports/collisions.csv)
 
 ui: setup  ## MLflow dashboard for the project's store on http://127.0.0.1:$(PORT)
 	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port $(PORT)

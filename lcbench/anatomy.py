@@ -265,6 +265,9 @@ class AnatomyConfig:
     )
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     worlds: list[str] | None = None  # None: every world of those experiments
+    # a collisions.csv of an earlier anatomy: a run whose policy is not in this store keeps the
+    # classification that file holds for its run id (when its count matches the run's log)
+    earlier: str | None = None
     progress: bool = True
 
 
@@ -282,6 +285,8 @@ def check_anatomy_config(cfg: AnatomyConfig) -> None:
             raise ConfigError(f"methods: {method!r} is not a method; expected one of {METHODS}")
     for world in cfg.worlds or []:
         check_name("worlds", world)
+    if cfg.earlier is not None and not Path(cfg.earlier).is_file():
+        raise ConfigError(f"earlier: {cfg.earlier!r} is not a file (a collisions.csv)")
 
 
 @dataclass
@@ -296,6 +301,7 @@ class RunAnatomy:
     collisions: int
     contacts: list[tuple[int, Contact]]  # (episode, contact)
     skipped: str | None = None
+    carried: bool = False  # contacts read from `AnatomyConfig.earlier`, not replayed here
 
 
 def collision_anatomy(cfg: AnatomyConfig, data=None) -> list[RunAnatomy]:
@@ -309,6 +315,7 @@ def collision_anatomy(cfg: AnatomyConfig, data=None) -> list[RunAnatomy]:
     runs = runs[runs["test_core"].isna()]  # a transfer test is the transfer report's
     runs = runs.drop_duplicates("config_hash", keep="last")
     client = tracking.connect(data.tracking_uri)
+    earlier = read_contacts(Path(cfg.earlier)) if cfg.earlier else {}
     out = []
     bar = tqdm(list(runs.itertuples(index=False)), desc="replaying", disable=not cfg.progress)
     for run in bar:
@@ -324,6 +331,7 @@ def collision_anatomy(cfg: AnatomyConfig, data=None) -> list[RunAnatomy]:
         bar.set_postfix(world=run.world, method=run.method, seed=run.seed)
         make_policy, entry.skipped = _policy(client, run)
         if make_policy is None:
+            _carry(entry, earlier.get(entry.run_id))
             continue
         replay = replay_run(env_config_of(run.options), make_policy, int(run.seed), logged)
         if replay.mismatch:
@@ -335,6 +343,30 @@ def collision_anatomy(cfg: AnatomyConfig, data=None) -> list[RunAnatomy]:
             for c in lap
         ]
     return out
+
+
+def read_contacts(path: Path) -> dict[str, list[tuple[int, Contact]]]:
+    """A collisions.csv (`write_anatomy`) read back: run id -> its (episode, contact) rows."""
+    contacts: dict[str, list[tuple[int, Contact]]] = {}
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            contact = Contact(
+                row["kind"],
+                *(float(row[k]) for k in ("dx_m", "dy_m", "closing_mps", "other_speed_mps")),
+            )
+            contacts.setdefault(row["run_id"], []).append((int(row["episode"]), contact))
+    return contacts
+
+
+def _carry(entry: RunAnatomy, earlier: list[tuple[int, Contact]] | None) -> None:
+    """An earlier replay's contacts for a run not replayable here, if they are all of its
+    logged collisions (else it stays not replayed, saying so)."""
+    if earlier is None:
+        return
+    if len(earlier) != entry.collisions:
+        entry.skipped += f"; the earlier file has {len(earlier)} of its {entry.collisions}"
+        return
+    entry.contacts, entry.skipped, entry.carried = list(earlier), None, True
 
 
 def _policy(client, run):
@@ -410,6 +442,7 @@ def _markdown(rows: list[dict], entries: Sequence[RunAnatomy]) -> str:
     ]
     safe = [f"{r['world']} {METHOD_LABELS[r['method']]}" for r in rows if not r["collisions"]]
     skipped = [e for e in entries if e.skipped]
+    carried = [e for e in entries if e.carried]
     lines = [
         "# Collision anatomy: what the ego's test collisions were",
         "",
@@ -427,6 +460,13 @@ def _markdown(rows: list[dict], entries: Sequence[RunAnatomy]) -> str:
         "",
         f"No test collision: {', '.join(safe) or 'none'}.",
     ]
+    if carried:
+        lines += [
+            "",
+            f"Of the replayed collisions, {sum(len(e.contacts) for e in carried)} (of "
+            f"{len(carried)} runs whose policies are not in the store read) were classified by an "
+            "earlier replay of the same runs and are carried from its collisions.csv.",
+        ]
     if skipped:
         lines += ["", "Not replayed (their collisions are in `collisions`, not in the kinds):", ""]
         lines += [

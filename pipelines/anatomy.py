@@ -7,6 +7,7 @@ figures/collisions.png. A learned run needs its policy in the store it is read f
 it was trained in): the others are listed as not replayed.
 
     python -m pipelines.anatomy [experiments=[claims]] [worlds=[no_yield]] [out_dir=/tmp/a]
+        [earlier=reports/collisions.csv]   # keep the classified collisions of runs without policy
 """
 
 from __future__ import annotations
@@ -37,7 +38,11 @@ def _hydra_main(cfg: DictConfig) -> None:
     paths = write_anatomy(anatomy_cfg, entries)
     replayed = sum(len(e.contacts) for e in entries)
     total = sum(e.collisions for e in entries)
-    print(f"{replayed} of {total} test collisions replayed and classified: {paths['md']}")
+    carried = sum(len(e.contacts) for e in entries if e.carried)
+    of_earlier = f" ({carried} carried from {anatomy_cfg.earlier})" if carried else ""
+    print(
+        f"{replayed} of {total} test collisions replayed and classified{of_earlier}: {paths['md']}"
+    )
 
 
 def main() -> None:

@@ -19,7 +19,9 @@ from lcbench.anatomy import (
     EgoState,
     check_anatomy_config,
     classify,
+    collision_anatomy,
     env_config_of,
+    read_contacts,
     replay_run,
     tally,
 )
@@ -163,9 +165,58 @@ def test_the_command_writes_the_table_csv_and_figure_from_a_real_store(tmp_path,
     assert (out / "figures" / "collisions.png").stat().st_size > 0
 
 
+def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(tmp_path, monkeypatch):
+    """A store imported from the archive holds no policies: the committed collisions.csv keeps
+    their runs classified, only where the earlier file has all of a run's collisions."""
+    import lcbench.anatomy as anatomy
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = tracking.connect(uri)
+    exp_id = tracking.ensure_experiment(client, "lcbench", uri)
+    cfg = Config()
+    cfg.method.name, cfg.progress = "keep_lane", False
+    cfg.env = _colliding_world()
+    cfg.test.episodes = 3
+    cfg.tracking.uri = uri
+    evaluate_stage(cfg, client, exp_id, tracking.run_labels(validate(cfg)), progress=False)
+    first = AnatomyConfig(tracking_uri=uri, out_dir=str(tmp_path / "a"), experiments=["adhoc"])
+    first.progress = False
+    (replayed,) = collision_anatomy(first)
+    anatomy.write_anatomy(first, [replayed])
+    earlier = tmp_path / "a" / "collisions.csv"
+    (read,) = read_contacts(earlier).values()
+    assert [(e, c.kind) for e, c in read] == [(e, c.kind) for e, c in replayed.contacts]
+    for (_, c), (_, r) in zip(read, replayed.contacts, strict=True):  # written to 3 decimals
+        assert c.dx == pytest.approx(r.dx, abs=5e-4) and c.dy == pytest.approx(r.dy, abs=5e-4)
+
+    missing = "its train run's policy is not in this store (no policy)"
+    monkeypatch.setattr(anatomy, "_policy", lambda client, run: (None, missing))
+    again = dataclasses.replace(first, earlier=str(earlier), out_dir=str(tmp_path / "b"))
+    (carried,) = collision_anatomy(again)
+    assert carried.carried and carried.skipped is None
+    assert carried.contacts == read
+    anatomy.write_anatomy(again, [carried])
+    assert (tmp_path / "b" / "collisions.csv").read_text() == earlier.read_text()
+    n = replayed.collisions
+    assert (
+        f"Of the replayed collisions, {n} (of 1 runs"
+        in (tmp_path / "b" / "collisions.md").read_text()
+    )
+
+    rows = earlier.read_text().splitlines()
+    earlier.write_text("\n".join(rows[:-1]) + "\n")  # one collision short: not carried
+    (short,) = collision_anatomy(again)
+    assert not short.carried and short.contacts == []
+    assert short.skipped == f"{missing}; the earlier file has {n - 1} of its {n}"
+    without = dataclasses.replace(again, earlier=None)
+    assert collision_anatomy(without)[0].skipped == missing
+
+
 def test_names_that_are_not_lcbench_s_are_refused_naming_the_key():
     with pytest.raises(ConfigError, match="methods: 'bogus' is not a method"):
         check_anatomy_config(AnatomyConfig(methods=["bogus"]))
     with pytest.raises(ConfigError, match="experiments"):
         check_anatomy_config(AnatomyConfig(experiments=["../up"]))
+    with pytest.raises(ConfigError, match="earlier: '/no/such.csv' is not a file"):
+        check_anatomy_config(AnatomyConfig(earlier="/no/such.csv"))
     check_anatomy_config(AnatomyConfig())
