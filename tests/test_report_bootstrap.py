@@ -253,3 +253,14 @@ def test_the_default_is_ten_thousand_resamples():
     values = np.sqrt(np.arange(2.0, 22.0))
     low, high = hand_interval(hand_means(values, 10_000, np.random.default_rng(0)), 0.95)
     assert_interval(bootstrap_ci(values), values.mean(), low, high, 20)
+
+
+@pytest.mark.parametrize(("confidence", "sizes"), [(0.95, 3), (0.9, 2), (0.99, 3), (0.999, 4)])
+def test_up_to_range_only_sizes_the_interval_is_the_range_of_the_values(confidence, sizes):
+    assert bootstrap.range_only_sizes(confidence) == sizes
+    rng = np.random.default_rng(1)
+    for n in range(2, sizes + 3):
+        values = rng.normal(size=n)
+        iv = bootstrap.bootstrap_ci(values, confidence=confidence, n_resamples=20_000)
+        is_range = (iv.low, iv.high) == (values.min(), values.max())
+        assert is_range == (n <= sizes), n

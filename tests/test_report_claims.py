@@ -269,6 +269,7 @@ def test_the_report_writes_the_new_sections(store, tmp_path):
     md = (result.out_dir / "claims_matrix.md").read_text()
     assert "| hostile | not resolved: −" not in md and "| hostile | not resolved: -0.15" in md
     assert "| C1: P(improvement) |" in md and "(n=4) | 0.25 [" in md
+    assert "With 3 seeds or fewer the 95% interval is the range of the seeds' differences" in md
     csv_header = result.files["claims_csv"].read_text().splitlines()[0]
     assert csv_header.endswith(",verdict,poi,poi_low,poi_high")
     assert json.dumps(sorted(result.matrix["world"].unique())) == '["default", "hostile"]'

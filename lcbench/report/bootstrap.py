@@ -86,6 +86,17 @@ def bootstrap_ci(
     return Interval(estimate, float(min(low, estimate)), float(max(high, estimate)), int(arr.size))
 
 
+def range_only_sizes(confidence: float) -> int:
+    """The largest sample size whose percentile interval is the sample's range: below it a
+    resample of n values draws only the smallest with chance n**-n, more than the interval's
+    tail (1 - confidence) / 2, so "the interval excludes 0" says only that every value agrees."""
+    tail = (1.0 - confidence) / 2.0
+    n = 1
+    while (n + 1) ** -(n + 1) > tail:
+        n += 1
+    return n
+
+
 def paired_difference_ci(
     a: Sequence[float] | np.ndarray,
     b: Sequence[float] | np.ndarray,

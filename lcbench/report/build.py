@@ -20,6 +20,7 @@ from lcbench.config import check_name
 from lcbench.errors import ConfigError
 from lcbench.names import ABLATION_EXPERIMENT_TAG, METHODS, REPORT_STAGE, REWARDS, TAGS
 from lcbench.report import figures
+from lcbench.report.bootstrap import range_only_sizes
 from lcbench.report.claims import (
     CLAIMS,
     calibration_display,
@@ -361,7 +362,10 @@ CLAIMS_INTRO = (
     "only) on the test laps; C5: rule-based DQN's test lane changes minus those of its first "
     "{early} training episodes. A claim holds when the interval lies on its side of 0, is "
     "reversed when it lies on the other, and is not resolved otherwise (or with one seed); C2 is "
-    "a non-inferiority claim with a margin of {margin} MPH. P(improvement) (Agarwal et al., "
+    "a non-inferiority claim with a margin of {margin} MPH. With {range_only} seeds or fewer "
+    "the {pct} interval is the range of the seeds' differences (a resample draws only the "
+    "smallest with a chance above its tail), so a verdict there says that every seed agrees, "
+    "not more. P(improvement) (Agarwal et al., "
     "NeurIPS 2021): the probability that a seed of the claim's side does better than a seed of "
     "the other in the claim's direction, over every pair of the same seeds, ties counting half "
     "(C2's margin plays no part), [{pct} stratified bootstrap interval, each side's seeds "
@@ -369,12 +373,18 @@ CLAIMS_INTRO = (
 )
 
 
+def _claims_intro(cfg: ReportConfig) -> str:
+    return CLAIMS_INTRO.format(
+        pct=f"{cfg.bootstrap.confidence:.0%}",
+        early=cfg.train_episodes_in_figure,
+        margin=next(c for c in CLAIMS if c.key == "C2").margin,
+        range_only=range_only_sizes(cfg.bootstrap.confidence),
+    )
+
+
 def _claims_markdown(cfg: ReportConfig, matrix: pd.DataFrame) -> str:
     header, rows = claims_display(matrix, cfg.claims_worlds)
-    c2 = next(c for c in CLAIMS if c.key == "C2")
-    intro = CLAIMS_INTRO.format(
-        pct=f"{cfg.bootstrap.confidence:.0%}", early=cfg.train_episodes_in_figure, margin=c2.margin
-    )
+    intro = _claims_intro(cfg)
     lines = ["# Claims matrix: which of the paper's claims hold in which world", "", intro, ""]
     where = ", ".join(cfg.claims_experiments)
     lines.append(f"Source: FINISHED test runs tagged with each world, in {where}.")
@@ -542,8 +552,7 @@ def _html(
     s.image(files["ablation_png"], "Reward ablation, filter on vs off")
     sections.append(s)
     s = Section("Claims matrix")
-    c2 = next(c for c in CLAIMS if c.key == "C2")
-    s.text(CLAIMS_INTRO.format(pct=pct, early=cfg.train_episodes_in_figure, margin=c2.margin))
+    s.text(_claims_intro(cfg))
     header, rows = claims_display(extra["matrix"], cfg.claims_worlds)
     s.table(header, rows, text_cols=tuple(range(len(header))))
     s.image(files["claims_png"], "Claims matrix: verdict and paired difference per world")
