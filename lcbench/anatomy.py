@@ -272,8 +272,8 @@ class AnatomyConfig:
 
 
 FILES = {"md": "collisions.md", "csv": "collisions.csv", "png": "figures/collisions.png"}
-CONTACT_COLUMNS = ("world", "method", "seed", "run_id", "episode", "kind", "dx_m", "dy_m")
-CONTACT_COLUMNS += ("closing_mps", "other_speed_mps")
+CONTACT_VALUES = ("dx_m", "dy_m", "closing_mps", "other_speed_mps")  # a Contact's floats, in order
+CONTACT_COLUMNS = ("world", "method", "seed", "run_id", "episode", "kind", *CONTACT_VALUES)
 
 
 def check_anatomy_config(cfg: AnatomyConfig) -> None:
@@ -350,10 +350,7 @@ def read_contacts(path: Path) -> dict[str, list[tuple[int, Contact]]]:
     contacts: dict[str, list[tuple[int, Contact]]] = {}
     with path.open(newline="") as f:
         for row in csv.DictReader(f):
-            contact = Contact(
-                row["kind"],
-                *(float(row[k]) for k in ("dx_m", "dy_m", "closing_mps", "other_speed_mps")),
-            )
+            contact = Contact(row["kind"], *(float(row[k]) for k in CONTACT_VALUES))
             contacts.setdefault(row["run_id"], []).append((int(row["episode"]), contact))
     return contacts
 

@@ -133,7 +133,8 @@ def test_the_env_is_read_back_from_a_runs_params():
     assert env_config_of({}, "sumo").traffic_core == "sumo"
 
 
-def test_the_command_writes_the_table_csv_and_figure_from_a_real_store(tmp_path, run_pipeline):
+def _colliding_test_run(tmp_path):
+    """A real SQLite store with keep_lane's 3 test laps in the colliding world: (uri, result)."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = tracking.connect(uri)
     exp_id = tracking.ensure_experiment(client, "lcbench", uri)
@@ -143,7 +144,11 @@ def test_the_command_writes_the_table_csv_and_figure_from_a_real_store(tmp_path,
     cfg.test.episodes = 3
     cfg.tracking.uri = uri
     labels = tracking.run_labels(validate(cfg))
-    result = evaluate_stage(cfg, client, exp_id, labels, progress=False)
+    return uri, evaluate_stage(cfg, client, exp_id, labels, progress=False)
+
+
+def test_the_command_writes_the_table_csv_and_figure_from_a_real_store(tmp_path, run_pipeline):
+    uri, result = _colliding_test_run(tmp_path)
     collisions = sum(r["collisions"] for r in result.records)
     assert collisions > 0
     out = tmp_path / "reports"
@@ -170,15 +175,7 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(tmp_pa
     their runs classified, only where the earlier file has all of a run's collisions."""
     import lcbench.anatomy as anatomy
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    client = tracking.connect(uri)
-    exp_id = tracking.ensure_experiment(client, "lcbench", uri)
-    cfg = Config()
-    cfg.method.name, cfg.progress = "keep_lane", False
-    cfg.env = _colliding_world()
-    cfg.test.episodes = 3
-    cfg.tracking.uri = uri
-    evaluate_stage(cfg, client, exp_id, tracking.run_labels(validate(cfg)), progress=False)
+    uri, _ = _colliding_test_run(tmp_path)
     first = AnatomyConfig(tracking_uri=uri, out_dir=str(tmp_path / "a"), experiments=["adhoc"])
     first.progress = False
     (replayed,) = collision_anatomy(first)
