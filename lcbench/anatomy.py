@@ -16,6 +16,7 @@ from __future__ import annotations
 import ast
 import csv
 import dataclasses
+import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +33,8 @@ from lcbench.env.traffic import TrafficSnapshot, lane_band
 from lcbench.errors import ConfigError, first_line
 from lcbench.names import METHOD_LABELS, METHODS
 from lcbench.report.data import REPO_ROOT
+
+log = logging.getLogger(__name__)
 
 # Each kind: (name, what it says). The order is the tables' and the figure's. Who was changing
 # lanes comes first: a car that moves into another's lane is the cause whatever the positions.
@@ -374,8 +377,9 @@ def _policy(client, run):
 
     try:
         return method_policy(run.method, int(run.seed), client, run.train_run_id), None
-    except tracking.TrackingError as exc:
-        return None, f"its train run's policy is not in this store ({first_line(exc)})"
+    except tracking.TrackingError as exc:  # the detail names this store's run ids: logged only
+        log.info("%s seed %s: %s", run.method, run.seed, first_line(exc))
+        return None, "its train run's policy is not in this store"
 
 
 def anatomy_table(entries: Sequence[RunAnatomy]) -> list[dict]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import types
 
 import numpy as np
 import pytest
@@ -207,6 +208,19 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(tmp_pa
     assert short.skipped == f"{missing}; the earlier file has {n - 1} of its {n}"
     without = dataclasses.replace(again, earlier=None)
     assert collision_anatomy(without)[0].skipped == missing
+
+
+def test_a_train_run_without_its_policy_is_named_without_this_stores_run_ids(tmp_path):
+    """An archive import renumbers train runs, so the report's reason must not name them."""
+    import lcbench.anatomy as anatomy
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = tracking.connect(uri)
+    train = client.create_run(tracking.ensure_experiment(client, "lcbench", uri)).info.run_id
+    run = types.SimpleNamespace(method="dqn", seed="0", train_run_id=train)
+    policy, why = anatomy._policy(client, run)
+    assert policy is None
+    assert why == "its train run's policy is not in this store" and train not in why
 
 
 def test_names_that_are_not_lcbench_s_are_refused_naming_the_key():
