@@ -424,10 +424,17 @@ def write_anatomy(cfg: AnatomyConfig, entries: Sequence[RunAnatomy]) -> dict[str
                 values = (c.dx, c.dy, c.closing_mps, c.other_speed_mps)
                 writer.writerow(
                     [e.world, e.method, e.seed, e.run_id, episode, c.kind]
-                    + [f"{v:.3f}" for v in values]
+                    + [_decimals(v) for v in values]
                 )
     _figure(rows, paths["png"])
     return paths
+
+
+def _decimals(value: float) -> str:
+    """A csv value to 3 decimals, a negative that rounds to zero written as 0.000: the sign of
+    a value within rounding of zero is noise that would move the committed file."""
+    text = f"{value:.3f}"
+    return "0.000" if text == "-0.000" else text
 
 
 def _markdown(rows: list[dict], entries: Sequence[RunAnatomy]) -> str:

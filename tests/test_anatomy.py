@@ -17,7 +17,9 @@ from lcbench.agents.policies import BASELINES
 from lcbench.anatomy import (
     KINDS,
     AnatomyConfig,
+    Contact,
     EgoState,
+    RunAnatomy,
     check_anatomy_config,
     classify,
     collision_anatomy,
@@ -221,6 +223,17 @@ def test_a_train_run_without_its_policy_is_named_without_this_stores_run_ids(tmp
     policy, why = anatomy._policy(client, run)
     assert policy is None
     assert why == "its train run's policy is not in this store" and train not in why
+
+
+def test_the_csv_writes_a_value_within_rounding_of_zero_without_a_sign(tmp_path):
+    import lcbench.anatomy as anatomy
+
+    contact = Contact("other_cut_in", 4.2, -0.0004, -1e-9, 20.0)
+    entry = RunAnatomy("no_yield", "dqn", 0, "r", 1, 1, [(0, contact)])
+    cfg = AnatomyConfig(out_dir=str(tmp_path))
+    anatomy.write_anatomy(cfg, [entry])
+    (row,) = csv.DictReader((tmp_path / "collisions.csv").open())
+    assert (row["dx_m"], row["dy_m"], row["closing_mps"]) == ("4.200", "0.000", "0.000")
 
 
 def test_names_that_are_not_lcbench_s_are_refused_naming_the_key():
