@@ -345,6 +345,16 @@ def collision_anatomy(cfg: AnatomyConfig, data=None) -> list[RunAnatomy]:
             for episode, lap in zip(replay.episodes, replay.contacts, strict=True)
             for c in lap
         ]
+    absent = [e for e in out if e.skipped and e.skipped.startswith(NO_POLICY)]
+    carried = sum(e.carried for e in out)
+    if absent or carried:
+        log.info(
+            "train policies not in this store: %d runs, %d carried from the earlier file, %d"
+            " not replayed (each one's MLflow detail at DEBUG)",
+            len(absent) + carried,
+            carried,
+            len(absent),
+        )
     return out
 
 
@@ -369,6 +379,9 @@ def _carry(entry: RunAnatomy, earlier: list[tuple[int, Contact]] | None) -> None
     entry.contacts, entry.skipped, entry.carried = list(earlier), None, True
 
 
+NO_POLICY = "its train run's policy is not in this store"
+
+
 def _policy(client, run):
     """(`env -> policy`, None) as the test stage loads it, or (None, why not): a learned run's
     train run may lack its policy here (a store imported from the archive holds none)."""
@@ -378,8 +391,8 @@ def _policy(client, run):
     try:
         return method_policy(run.method, int(run.seed), client, run.train_run_id), None
     except tracking.TrackingError as exc:  # the detail names this store's run ids: logged only
-        log.info("%s seed %s: %s", run.method, run.seed, first_line(exc))
-        return None, "its train run's policy is not in this store"
+        log.debug("%s seed %s: %s", run.method, run.seed, first_line(exc))
+        return None, NO_POLICY
 
 
 def anatomy_table(entries: Sequence[RunAnatomy]) -> list[dict]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import logging
 import types
 
 import numpy as np
@@ -173,7 +174,9 @@ def test_the_command_writes_the_table_csv_and_figure_from_a_real_store(tmp_path,
     assert (out / "figures" / "collisions.png").stat().st_size > 0
 
 
-def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(tmp_path, monkeypatch):
+def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(
+    tmp_path, monkeypatch, caplog
+):
     """A store imported from the archive holds no policies: the committed collisions.csv keeps
     their runs classified, only where the earlier file has all of a run's collisions."""
     import lcbench.anatomy as anatomy
@@ -192,8 +195,13 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(tmp_pa
     missing = "its train run's policy is not in this store (no policy)"
     monkeypatch.setattr(anatomy, "_policy", lambda client, run: (None, missing))
     again = dataclasses.replace(first, earlier=str(earlier), out_dir=str(tmp_path / "b"))
+    caplog.set_level(logging.INFO, logger="lcbench.anatomy")
     (carried,) = collision_anatomy(again)
     assert carried.carried and carried.skipped is None
+    summary = "train policies not in this store: 1 runs, 1 carried from the earlier file, 0 not"
+    assert [r.getMessage() for r in caplog.records if r.name == "lcbench.anatomy"] == [
+        f"{summary} replayed (each one's MLflow detail at DEBUG)"
+    ]
     assert carried.contacts == read
     anatomy.write_anatomy(again, [carried])
     assert (tmp_path / "b" / "collisions.csv").read_text() == earlier.read_text()
@@ -205,8 +213,10 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(tmp_pa
 
     rows = earlier.read_text().splitlines()
     earlier.write_text("\n".join(rows[:-1]) + "\n")  # one collision short: not carried
+    caplog.clear()
     (short,) = collision_anatomy(again)
     assert not short.carried and short.contacts == []
+    assert "1 runs, 0 carried from the earlier file, 1 not replayed" in caplog.text
     assert short.skipped == f"{missing}; the earlier file has {n - 1} of its {n}"
     without = dataclasses.replace(again, earlier=None)
     assert collision_anatomy(without)[0].skipped == missing
