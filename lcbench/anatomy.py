@@ -277,6 +277,8 @@ class AnatomyConfig:
 FILES = {"md": "collisions.md", "csv": "collisions.csv", "png": "figures/collisions.png"}
 CONTACT_VALUES = ("dx_m", "dy_m", "closing_mps", "other_speed_mps")  # a Contact's floats, in order
 CONTACT_COLUMNS = ("world", "method", "seed", "run_id", "episode", "kind", *CONTACT_VALUES)
+# why a learned run was not replayed when its train run's policy is missing from the store
+NO_POLICY = "its train run's policy is not in this store"
 
 
 def check_anatomy_config(cfg: AnatomyConfig) -> None:
@@ -377,9 +379,6 @@ def _carry(entry: RunAnatomy, earlier: list[tuple[int, Contact]] | None) -> None
         entry.skipped += f"; the earlier file has {len(earlier)} of its {entry.collisions}"
         return
     entry.contacts, entry.skipped, entry.carried = list(earlier), None, True
-
-
-NO_POLICY = "its train run's policy is not in this store"
 
 
 def _policy(client, run):

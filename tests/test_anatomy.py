@@ -192,7 +192,7 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(
     for (_, c), (_, r) in zip(read, replayed.contacts, strict=True):  # written to 3 decimals
         assert c.dx == pytest.approx(r.dx, abs=5e-4) and c.dy == pytest.approx(r.dy, abs=5e-4)
 
-    missing = "its train run's policy is not in this store (no policy)"
+    missing = f"{anatomy.NO_POLICY} (no policy)"
     monkeypatch.setattr(anatomy, "_policy", lambda client, run: (None, missing))
     again = dataclasses.replace(first, earlier=str(earlier), out_dir=str(tmp_path / "b"))
     caplog.set_level(logging.INFO, logger="lcbench.anatomy")
