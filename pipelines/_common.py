@@ -12,7 +12,9 @@ import json
 import logging
 import os
 import re
+import signal
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -257,6 +259,86 @@ class PrepareTracking(Callback):
         _sweep.write_record(Path(hydra_cfg.runtime.output_dir), record)
 
 
+# Modules that turn an exception raised inside them into a config error, or leave a node
+# half-built for the next composition: Hydra's config loading and OmegaConf (and the parsers
+# under them). A Ctrl-C is held while one of these is running.
+_CONFIG_CODE = (
+    "omegaconf",
+    "yaml",
+    "antlr4",
+    "hydra._internal.config",
+    "hydra._internal.defaults_list",
+    "hydra._internal.grammar",
+    "hydra._internal.core_plugins.file_config_source",
+    "hydra._internal.core_plugins.importlib_resources_config_source",
+    "hydra._internal.core_plugins.structured_config_source",
+    "hydra.core.config_store",
+    "hydra.core.default_element",
+    "hydra.core.hydra_config",
+    "hydra.core.override_parser",
+)
+HELD_INTERRUPT_RETRY_S = 0.02  # how soon a held Ctrl-C is tried again
+
+
+def in_config_code(frame) -> bool:
+    """Whether `frame` or a frame it was called from runs Hydra's or OmegaConf's config code."""
+    while frame is not None:
+        if frame.f_globals.get("__name__", "").startswith(_CONFIG_CODE):
+            return True
+        frame = frame.f_back
+    return False
+
+
+class _OutsideConfigCode:
+    """The SIGINT handler: KeyboardInterrupt at once, or a moment later when the signal lands
+    in config code (tried again from a timer thread until the composition has returned)."""
+
+    def __init__(self) -> None:
+        self.held = False
+        self.timer: threading.Timer | None = None
+
+    def __call__(self, signum, frame) -> None:
+        if not in_config_code(frame):
+            self.held = False
+            raise KeyboardInterrupt
+        self.held = True
+        if self.timer is None:
+            self.timer = threading.Timer(HELD_INTERRUPT_RETRY_S, self._retry)
+            self.timer.daemon = True
+            self.timer.start()
+
+    def _retry(self) -> None:
+        self.timer = None
+        signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)  # wakes a sleep too
+
+    def stop(self) -> None:
+        timer, self.timer = self.timer, None
+        if timer is not None:
+            timer.cancel()
+            timer.join()
+
+
+@contextmanager
+def interrupts_outside_config_code() -> Iterator[None]:
+    """Ctrl-C raises KeyboardInterrupt only outside Hydra's config loading and OmegaConf. One
+    that lands while Hydra composes a sweep's next point comes out of them as a config error
+    ("'NoneType' object has no attribute '_invalidate_flags_cache'", exit 1, not 130) and can
+    break their caches for the compositions after it; it is held until the composition has
+    returned. A Ctrl-C still held when the block ends is raised there."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    handler = _OutsideConfigCode()
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:  # the caller's handler first: a second try that fires now is its to raise
+        signal.signal(signal.SIGINT, previous or signal.default_int_handler)
+        handler.stop()
+    if handler.held:
+        raise KeyboardInterrupt
+
+
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped by Ctrl-C
 
 
@@ -298,9 +380,11 @@ def sweep_summary(prog: str, interrupted: bool = False) -> int:
 @contextmanager
 def summarized_sweep(prog: str) -> Iterator[None]:
     """Around a Hydra entry point: the sweep's summary at the end, and a non-zero exit if any
-    point failed (Hydra exits 1 already when it saw the failure; this also covers the rest)."""
+    point failed (Hydra exits 1 already when it saw the failure; this also covers the rest).
+    A Ctrl-C inside it is held while config code runs (`interrupts_outside_config_code`)."""
     try:
-        yield
+        with interrupts_outside_config_code():
+            yield
     except KeyboardInterrupt:  # Ctrl-C: what finished, then exit 130 without a traceback
         if PrepareTracking.sweep_dir is None:
             print(f"{prog}: interrupted", file=sys.stderr)

@@ -77,8 +77,8 @@ def _hydra_main(cfg: DictConfig) -> dict:
 
 
 def main() -> None:
-    precheck(sys.argv[1:], "config")
     with summarized_sweep("lcbench-train"):
+        precheck(sys.argv[1:], "config")
         _hydra_main()
 
 

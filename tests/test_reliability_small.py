@@ -1,5 +1,6 @@
 """Issue 15's small ones: names that would become paths, the report's output folder, a failed
-report's leftovers, Hydra's errors as one line, and Ctrl-C in a sweep."""
+report's leftovers, Hydra's errors as one line, and Ctrl-C in a sweep (also while Hydra
+composes a point)."""
 
 from __future__ import annotations
 
@@ -10,16 +11,19 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 
 import pytest
 from conftest import REPO
+from hydra.core.global_hydra import GlobalHydra
 
 import pipelines.report
 from lcbench import tracking
 from lcbench.errors import ConfigError
 from lcbench.report.build import ReportConfig, build_report, check_report_config
+from pipelines import _common
 
 
 def test_an_experiment_name_that_would_be_a_path_is_refused(tmp_path):
@@ -142,3 +146,82 @@ def test_ctrl_c_in_a_sweep_says_it_was_interrupted_and_exits_130(tmp_path, spawn
     assert "interrupted; 1 point finished before it: #0 " in summary[0]
     finished = summary[0].split("#0 ", 1)[1].split(";", 1)[0]
     assert "method=keep_lane" in finished and "mobil" not in finished
+
+
+def _ctrl_c_at_call(position: int):
+    """A trace function that sends this process SIGINT at the `position`-th call into config
+    code (-1: never), counting the calls in `.calls`."""
+
+    def trace(frame, event, arg):
+        if frame.f_globals.get("__name__", "").startswith(_common._CONFIG_CODE):
+            trace.calls += 1
+            if trace.calls == position:
+                sys.settrace(None)
+                signal.raise_signal(signal.SIGINT)
+
+    trace.calls = 0
+    return trace
+
+
+def _compose_with_ctrl_c_at(position: int):
+    """The outcome of a sweep point's composition with a Ctrl-C at `position`."""
+    GlobalHydra.instance().clear()
+    sys.settrace(_ctrl_c_at_call(position))
+    try:
+        return _common.compose_config("config", POINT, hydra=True)
+    finally:
+        sys.settrace(None)
+        GlobalHydra.instance().clear()
+
+
+POINT = ["method=mobil", "env=smoke"]
+
+
+@pytest.mark.slow
+def test_a_ctrl_c_anywhere_in_a_composition_is_a_keyboard_interrupt_and_breaks_nothing():
+    """The CI run of 2026-12-22 caught a Ctrl-C that landed while Hydra composed a sweep's
+    second point: it came out as a config error and exit 1. It is tried here at ~110 places
+    spread over one composition (~158,000 calls into config code): OmegaConf spoils a
+    KeyboardInterrupt raised in ~3% of them, in two phases that build nodes under
+    `flag_override`, ~2,300 and ~1,750 calls long, so this stride lands in both."""
+    reference = _common.compose_config("config", POINT)
+    counting = _ctrl_c_at_call(-1)
+    sys.settrace(counting)
+    try:
+        _common.compose_config("config", POINT, hydra=True)
+    finally:
+        sys.settrace(None)
+    positions = range(1, counting.calls, counting.calls // 110)
+
+    def outcome(position: int, held: bool) -> str:
+        try:
+            if held:
+                with _common.interrupts_outside_config_code():
+                    _compose_with_ctrl_c_at(position)
+                    time.sleep(5)  # a held Ctrl-C comes in a moment, not at the block's end
+            else:
+                _compose_with_ctrl_c_at(position)
+        except KeyboardInterrupt:
+            return "interrupted"
+        except Exception as exc:  # what Hydra makes of it
+            return f"{type(exc).__name__}: {exc}"
+        return "not interrupted"
+
+    unheld = next((p for p in positions if outcome(p, held=False) != "interrupted"), None)
+    assert unheld is not None, "Hydra no longer spoils a Ctrl-C: the hold may go"
+    for position in positions:
+        assert outcome(position, held=True) == "interrupted", position
+    assert _common.compose_config("config", POINT) == reference
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_ctrl_c_still_held_when_the_block_ends_is_raised_there(monkeypatch):
+    monkeypatch.setattr(_common, "HELD_INTERRUPT_RETRY_S", 60)  # no second try in time
+    composed = []
+    with pytest.raises(KeyboardInterrupt):
+        with _common.interrupts_outside_config_code():
+            composed.append(_compose_with_ctrl_c_at(1))
+    assert composed[0].method.name == "mobil"  # the composition was not cut short
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    timers = [t for t in threading.enumerate() if isinstance(t, threading.Timer)]
+    assert not [t for t in timers if t.is_alive()], "a second try would come later"
