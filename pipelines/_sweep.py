@@ -64,14 +64,18 @@ def open_parent(config: DictConfig, uri: str, experiment_id: str) -> SweepRun:
 
 
 def close_parent(parent: SweepRun, records: list[dict], interrupted: bool) -> None:
-    """The session's counts into the parent run, and its status: KILLED after a Ctrl-C,
-    FAILED if a point failed, else FINISHED. The store failing here is said, not raised: the
-    points' runs are what matters."""
+    """The session's counts into the parent run, and its status: KILLED after a Ctrl-C (and
+    so are the points' runs its stopped workers left RUNNING), FAILED if a point failed, else
+    FINISHED. The store failing here is said, not raised: the points' runs are what matters."""
     counts = {"points": len(records), "finished": 0, "skipped": 0, "failed": 0}
     for record in records:
         counts[outcome(record)] += 1
     status = "KILLED" if interrupted else "FAILED" if counts["failed"] else "FINISHED"
     try:
+        if interrupted:
+            abandoned = parent.mark_abandoned_points()
+            if abandoned:
+                log.info("%d runs of stopped workers marked KILLED", len(abandoned))
         parent.finish(counts, status)
     except Exception as exc:
         log.warning("sweep run %s not closed: %s", parent.run_id, first_line(exc))

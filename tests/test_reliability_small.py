@@ -225,3 +225,54 @@ def test_a_ctrl_c_still_held_when_the_block_ends_is_raised_there(monkeypatch):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     timers = [t for t in threading.enumerate() if isinstance(t, threading.Timer)]
     assert not [t for t in timers if t.is_alive()], "a second try would come later"
+
+
+def _running_point_runs(db) -> int:
+    """How many of the store's point runs (not the sweep's parent) are RUNNING."""
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+            return con.execute(
+                "select count(*) from runs where status = 'RUNNING' and run_uuid in"
+                " (select run_uuid from tags where key = 'lcbench.stage' and value != 'sweep')"
+            ).fetchone()[0]
+    except sqlite3.OperationalError:  # not made yet, or MLflow is creating its tables
+        return 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_ctrl_c_in_a_parallel_sweep_leaves_no_run_running(tmp_path, spawn):
+    db = tmp_path / "mlflow.db"
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.train",
+            "--multirun",
+            "method=rules_only,mobil",
+            "seed=0,1",
+            "env=smoke",
+            "test.episodes=40",
+            "hydra.launcher.n_jobs=2",
+            f"tracking.uri=sqlite:///{db}",
+            f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+    )
+    deadline = time.monotonic() + 400
+    while _running_point_runs(db) < 2 and proc.poll() is None:  # both workers drive a run
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    assert proc.poll() is None, "the sweep ended before its workers drove two runs at once"
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr, stderr[-3000:]
+    assert _running_point_runs(db) == 0
+    client = tracking.connect(f"sqlite:///{db}")
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    assert "KILLED" in {r.info.status for r in client.search_runs(experiments)}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import socket
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -20,6 +21,7 @@ from lcbench import tracking
 from lcbench.config import Config
 from lcbench.names import PARENT_RUN_TAG, SWEEP_HASH_TAG, SWEEP_STAGE, SWEEP_WALL
 from lcbench.report.data import load_runs
+from lcbench.tracking import lease
 from lcbench.tracking.sweep import open_sweep_run, sweep_hash, sweep_params
 from pipelines import _sweep
 from pipelines._common import quiet_dependencies
@@ -111,6 +113,37 @@ def test_a_points_runs_are_children_and_the_report_ignores_the_parent(store):
     assert PARENT_RUN_TAG not in tracking.run_tags(cfg, labels, "test")
     data = load_runs(uri, progress=False)
     assert list(data.runs["run_id"]) == [child.run_id]
+
+
+def test_after_a_ctrl_c_the_runs_of_stopped_workers_are_marked_killed(store):
+    client, exp_id, _ = store
+    parent = open_sweep_run(client, exp_id, "train", "smoke", {"seed": "0,1"})
+    here = socket.gethostname()
+    now = str(int(time.time()))
+    drivers = {
+        "stopped worker": (f"{here}:4194305:1", now),  # beyond Linux's largest pid
+        "this process": (lease.me(), now),
+        "elsewhere, beating": ("elsewhere:7:1", now),
+        "elsewhere, silent": ("elsewhere:7:1", str(int(time.time()) - 3600)),
+    }
+    runs = {}
+    for name, (owner, beat) in drivers.items():
+        tags = {PARENT_RUN_TAG: parent.run_id, lease.OWNER_TAG: owner, lease.HEARTBEAT_TAG: beat}
+        runs[name] = client.create_run(exp_id, tags=tags, run_name=name).info.run_id
+    finished = client.create_run(exp_id, tags={PARENT_RUN_TAG: parent.run_id}).info.run_id
+    client.set_terminated(finished)
+    outside = client.create_run(exp_id, tags={lease.OWNER_TAG: f"{here}:4194305:1"}).info.run_id
+    _sweep.close_parent(parent, [_record(0)], interrupted=True)
+    status = {name: client.get_run(run_id).info.status for name, run_id in runs.items()}
+    assert status == {
+        "stopped worker": "KILLED",
+        "this process": "RUNNING",
+        "elsewhere, beating": "RUNNING",
+        "elsewhere, silent": "KILLED",
+    }
+    assert client.get_run(finished).info.status == "FINISHED"
+    assert client.get_run(outside).info.status == "RUNNING"  # not one of this sweep's
+    assert client.get_run(parent.run_id).info.status == "KILLED"
 
 
 def _record(num, status="COMPLETED", method="dqn", seconds=60.0, ran=True, started=None):

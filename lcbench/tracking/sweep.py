@@ -20,6 +20,7 @@ from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from lcbench.names import (
+    PARENT_RUN_TAG,
     SWEEP_ENTRY_TAG,
     SWEEP_HASH_TAG,
     SWEEP_POINTS,
@@ -28,7 +29,7 @@ from lcbench.names import (
     TAGS,
 )
 from lcbench.tracking.identity import provenance_tags
-from lcbench.tracking.lease import settle, tag_filter
+from lcbench.tracking.lease import HEARTBEAT_TAG, OWNER_TAG, alive, settle, tag_filter
 from lcbench.tracking.run import Run
 from lcbench.tracking.store import retry
 
@@ -84,6 +85,29 @@ class SweepRun:
         metrics.append(Metric(SWEEP_WALL, time.time() - self.started, now, self.session))
         retry(self.client.log_batch, self.run_id, metrics=metrics)
         retry(self.client.set_terminated, self.run_id, status)
+
+    def mark_abandoned_points(self) -> list[str]:
+        """Mark KILLED the points' runs left RUNNING by a driver that is gone, and return
+        their ids. On a Ctrl-C, joblib in the sweep's process kills its parallel workers at
+        once, before their own KeyboardInterrupt can mark their runs KILLED as a point run in
+        the sweep's process does. A run whose driver lives (another session of this sweep) is
+        left to it; a rerun resumes a RUNNING and a KILLED run the same way."""
+        experiment_id = retry(self.client.get_run, self.run_id).info.experiment_id
+        running = retry(
+            self.client.search_runs,
+            [experiment_id],
+            filter_string=f"{tag_filter({PARENT_RUN_TAG: self.run_id})}"
+            " and attributes.status = 'RUNNING'",
+            max_results=1000,
+        )
+        abandoned = [
+            r.info.run_id
+            for r in running
+            if not alive(r.data.tags.get(OWNER_TAG), r.data.tags.get(HEARTBEAT_TAG))
+        ]
+        for run_id in abandoned:
+            retry(self.client.set_terminated, run_id, "KILLED")
+        return abandoned
 
 
 def _parents(client: MlflowClient, experiment_id: str, identity: dict[str, str]) -> list:
