@@ -20,7 +20,14 @@ from omegaconf import OmegaConf
 
 from lcbench.names import LEARNING_METHODS
 from lcbench.report.build import ReportConfig
-from pipelines._common import CONF_DIR, BadInput, compose_config, precheck
+from pipelines._common import (
+    CONF_DIR,
+    EXIT_INTERRUPTED,
+    BadInput,
+    compose_config,
+    interrupts_outside_config_code,
+    precheck,
+)
 from pipelines.archive import archive_dir
 from pipelines.schema import ReproduceConfig
 
@@ -91,9 +98,23 @@ def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
 
 
 def run_stage(name: str, command: list[str]) -> tuple[int, float]:
+    """Run one stage as a child process; its exit code and wall time. A Ctrl-C reaches the
+    stage too (one process group, as with make's recipes): it is left to record what it did
+    and exit, where `subprocess.call` would SIGKILL it mid-way, then the Ctrl-C goes on."""
     print(f"\n=== {name}: {' '.join(command[1:])}", flush=True)
     start = time.perf_counter()
-    code = subprocess.call(command)
+    stage = subprocess.Popen(command)
+    try:
+        code = stage.wait()
+    except KeyboardInterrupt:
+        while stage.poll() is None:
+            try:
+                stage.wait()
+            except KeyboardInterrupt:  # pressed again: the stage got it too
+                pass
+        minutes = (time.perf_counter() - start) / 60
+        print(f"=== {name}: interrupted after {minutes:.1f} min", flush=True)
+        raise
     seconds = time.perf_counter() - start
     print(f"=== {name}: exit {code} after {seconds / 60:.1f} min", flush=True)
     return code, seconds
@@ -139,8 +160,17 @@ def _hydra_main(raw) -> None:
 
 
 def main() -> None:
-    precheck(sys.argv[1:], "reproduce", typed)
-    _hydra_main()
+    try:
+        with interrupts_outside_config_code():
+            precheck(sys.argv[1:], "reproduce", typed)
+            _hydra_main()
+    except KeyboardInterrupt:
+        print(
+            "lcbench-reproduce: interrupted; rerun the same command: finished runs are skipped,"
+            " interrupted ones resume",
+            file=sys.stderr,
+        )
+        sys.exit(EXIT_INTERRUPTED)
 
 
 if __name__ == "__main__":

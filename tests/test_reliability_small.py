@@ -276,3 +276,45 @@ def test_ctrl_c_in_a_parallel_sweep_leaves_no_run_running(tmp_path, spawn):
     client = tracking.connect(f"sqlite:///{db}")
     experiments = [e.experiment_id for e in client.search_experiments()]
     assert "KILLED" in {r.info.status for r in client.search_runs(experiments)}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_ctrl_c_in_reproduce_lets_its_sweep_record_it_and_exits_130(tmp_path, spawn):
+    db = tmp_path / "mlflow.db"
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.reproduce",
+            "experiments=[smoke_calibration]",
+            "jobs=2",
+            "report=false",
+            f'archive_overrides=["dir={tmp_path / "runs"}"]',
+            f'train_overrides=["hydra.sweep.dir={tmp_path / "sweep"}","test.episodes=10"]',
+            f"timing_file={tmp_path / 'timing.json'}",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "SDL_VIDEODRIVER": "dummy", "MLFLOW_TRACKING_URI": f"sqlite:///{db}"},
+    )
+    deadline = time.monotonic() + 400
+    while _running_point_runs(db) < 1 and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    assert proc.poll() is None, "reproduce ended before its sweep drove a run"
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr, stderr[-3000:]
+    assert "=== sweep smoke_calibration: interrupted after " in stdout
+    assert "lcbench-train: sweep " in stderr  # the sweep said what finished: it was not killed
+    told = [line for line in stderr.splitlines() if line.startswith("lcbench-reproduce: ")]
+    assert told == [
+        "lcbench-reproduce: interrupted; rerun the same command: finished runs are skipped,"
+        " interrupted ones resume"
+    ]
+    assert _running_point_runs(db) == 0
+    assert not (tmp_path / "timing.json").exists()  # a timing is of a whole reproduce
