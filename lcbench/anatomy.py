@@ -350,10 +350,12 @@ def collision_anatomy(cfg: AnatomyConfig, data=None) -> list[RunAnatomy]:
     absent = [e for e in out if e.skipped and e.skipped.startswith(NO_POLICY)]
     carried = sum(e.carried for e in out)
     if absent or carried:
+        runs = len(absent) + carried
         log.info(
-            "train policies not in this store: %d runs, %d carried from the earlier file, %d"
+            "train policies not in this store: %d run%s, %d carried from the earlier file, %d"
             " not replayed (each one's MLflow detail at DEBUG)",
-            len(absent) + carried,
+            runs,
+            "" if runs == 1 else "s",
             carried,
             len(absent),
         )
@@ -481,11 +483,13 @@ def _markdown(rows: list[dict], entries: Sequence[RunAnatomy]) -> str:
         f"No test collision: {', '.join(safe) or 'none'}.",
     ]
     if carried:
+        one = len(carried) == 1
+        runs = f"{len(carried)} {'run whose policy is' if one else 'runs whose policies are'}"
         lines += [
             "",
-            f"Of the replayed collisions, {sum(len(e.contacts) for e in carried)} (of "
-            f"{len(carried)} runs whose policies are not in the store read) were classified by an "
-            "earlier replay of the same runs and are carried from its collisions.csv.",
+            f"Of the replayed collisions, {sum(len(e.contacts) for e in carried)} (of {runs}"
+            " not in the store read) were classified by an earlier replay of the same runs and"
+            " are carried from its collisions.csv.",
         ]
     if skipped:
         lines += ["", "Not replayed (their collisions are in `collisions`, not in the kinds):", ""]

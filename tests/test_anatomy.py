@@ -198,7 +198,7 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(
     caplog.set_level(logging.INFO, logger="lcbench.anatomy")
     (carried,) = collision_anatomy(again)
     assert carried.carried and carried.skipped is None
-    summary = "train policies not in this store: 1 runs, 1 carried from the earlier file, 0 not"
+    summary = "train policies not in this store: 1 run, 1 carried from the earlier file, 0 not"
     assert [r.getMessage() for r in caplog.records if r.name == "lcbench.anatomy"] == [
         f"{summary} replayed (each one's MLflow detail at DEBUG)"
     ]
@@ -207,7 +207,7 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(
     assert (tmp_path / "b" / "collisions.csv").read_text() == earlier.read_text()
     n = replayed.collisions
     assert (
-        f"Of the replayed collisions, {n} (of 1 runs"
+        f"Of the replayed collisions, {n} (of 1 run whose policy is not in the store read)"
         in (tmp_path / "b" / "collisions.md").read_text()
     )
 
@@ -216,7 +216,7 @@ def test_a_run_without_its_policy_keeps_an_earlier_replays_classification(
     caplog.clear()
     (short,) = collision_anatomy(again)
     assert not short.carried and short.contacts == []
-    assert "1 runs, 0 carried from the earlier file, 1 not replayed" in caplog.text
+    assert "1 run, 0 carried from the earlier file, 1 not replayed" in caplog.text
     assert short.skipped == f"{missing}; the earlier file has {n - 1} of its {n}"
     without = dataclasses.replace(again, earlier=None)
     assert collision_anatomy(without)[0].skipped == missing
