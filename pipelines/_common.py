@@ -340,6 +340,7 @@ def interrupts_outside_config_code() -> Iterator[None]:
 
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped by Ctrl-C
+RESUME_HINT = "rerun the same command: finished runs are skipped, interrupted ones resume"
 
 
 def sweep_summary(prog: str, interrupted: bool = False) -> int:
@@ -360,8 +361,8 @@ def sweep_summary(prog: str, interrupted: bool = False) -> int:
         done = [f"#{r['num']} {r['point']}" for r in records if r["status"] == "COMPLETED"]
         told = (
             f"interrupted; {len(done)} point{'' if len(done) == 1 else 's'} finished before it"
-            f"{': ' + ', '.join(done) if done else ''}; the others did not finish (rerun the"
-            " same command: finished runs are skipped, interrupted ones resume)"
+            f"{': ' + ', '.join(done) if done else ''}; the others did not finish"
+            f" ({RESUME_HINT})"
         )
     else:
         told = (

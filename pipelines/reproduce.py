@@ -23,6 +23,7 @@ from lcbench.report.build import ReportConfig
 from pipelines._common import (
     CONF_DIR,
     EXIT_INTERRUPTED,
+    RESUME_HINT,
     BadInput,
     compose_config,
     interrupts_outside_config_code,
@@ -165,11 +166,7 @@ def main() -> None:
             precheck(sys.argv[1:], "reproduce", typed)
             _hydra_main()
     except KeyboardInterrupt:
-        print(
-            "lcbench-reproduce: interrupted; rerun the same command: finished runs are skipped,"
-            " interrupted ones resume",
-            file=sys.stderr,
-        )
+        print(f"lcbench-reproduce: interrupted; {RESUME_HINT}", file=sys.stderr)
         sys.exit(EXIT_INTERRUPTED)
 
 

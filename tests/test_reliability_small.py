@@ -22,6 +22,7 @@ from hydra.core.global_hydra import GlobalHydra
 import pipelines.report
 from lcbench import tracking
 from lcbench.errors import ConfigError
+from lcbench.names import SWEEP_STAGE, TAGS
 from lcbench.report.build import ReportConfig, build_report, check_report_config
 from pipelines import _common
 
@@ -99,6 +100,30 @@ def test_a_bad_report_key_is_one_line(monkeypatch, capsys):
     assert lines[0].startswith("lcbench-report: error: ") and "foo" in lines[0]
 
 
+def _ctrl_c_when(spawn, args, ready, env=None, poll_s=0.2) -> tuple[str, str]:
+    """Run `python -m <args>` from the repository root in its own process group, press Ctrl-C
+    (SIGINT to the whole group, as a terminal does) once `ready()` holds, and return its stdout
+    and stderr after checking that it exited 130 without a traceback."""
+    proc = spawn(
+        [sys.executable, "-m", *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "SDL_VIDEODRIVER": "dummy", **(env or {})},
+    )
+    deadline = time.monotonic() + 400
+    while not ready() and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(poll_s)
+    assert proc.poll() is None, "it ended before it was ready for the Ctrl-C"
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr + stdout, stderr[-3000:]
+    return stdout, stderr
+
+
 def _ended(sweep) -> bool:
     """Whether a point of the sweep has ended (its record says RUNNING until then)."""
     return any(
@@ -111,35 +136,18 @@ def _ended(sweep) -> bool:
 @pytest.mark.timeout(600)
 def test_ctrl_c_in_a_sweep_says_it_was_interrupted_and_exits_130(tmp_path, spawn):
     sweep = tmp_path / "sweep"
-    proc = spawn(
-        [
-            sys.executable,
-            "-m",
-            "pipelines.train",
-            "--multirun",
-            "method=keep_lane,mobil",
-            "env=smoke",
-            "test.episodes=4",
-            "progress=false",
-            "hydra.launcher.n_jobs=1",
-            f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}",
-            f"hydra.sweep.dir={sweep}",
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
-    )
-    deadline = time.monotonic() + 400
-    while not _ended(sweep) and proc.poll() is None:  # until the first point has ended
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    assert proc.poll() is None, "the sweep ended before the second point"
-    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: the terminal signals the whole group
-    stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stderr[-3000:]
-    assert "Traceback" not in stderr + stdout, stderr[-3000:]
+    args = [
+        "pipelines.train",
+        "--multirun",
+        "method=keep_lane,mobil",
+        "env=smoke",
+        "test.episodes=4",
+        "progress=false",
+        "hydra.launcher.n_jobs=1",
+        f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}",
+        f"hydra.sweep.dir={sweep}",
+    ]
+    stdout, stderr = _ctrl_c_when(spawn, args, lambda: _ended(sweep), poll_s=0.05)
     assert "all 2 points finished" not in stderr + stdout
     summary = [line for line in stderr.splitlines() if line.startswith("lcbench-train: sweep")]
     assert len(summary) == 1, stderr[-3000:]
@@ -233,7 +241,8 @@ def _running_point_runs(db) -> int:
         with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
             return con.execute(
                 "select count(*) from runs where status = 'RUNNING' and run_uuid in"
-                " (select run_uuid from tags where key = 'lcbench.stage' and value != 'sweep')"
+                " (select run_uuid from tags where key = ? and value != ?)",
+                (TAGS["stage"], SWEEP_STAGE),
             ).fetchone()[0]
     except sqlite3.OperationalError:  # not made yet, or MLflow is creating its tables
         return 0
@@ -243,35 +252,18 @@ def _running_point_runs(db) -> int:
 @pytest.mark.timeout(600)
 def test_ctrl_c_in_a_parallel_sweep_leaves_no_run_running(tmp_path, spawn):
     db = tmp_path / "mlflow.db"
-    proc = spawn(
-        [
-            sys.executable,
-            "-m",
-            "pipelines.train",
-            "--multirun",
-            "method=rules_only,mobil",
-            "seed=0,1",
-            "env=smoke",
-            "test.episodes=40",
-            "hydra.launcher.n_jobs=2",
-            f"tracking.uri=sqlite:///{db}",
-            f"hydra.sweep.dir={tmp_path / 'sweep'}",
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
-    )
-    deadline = time.monotonic() + 400
-    while _running_point_runs(db) < 2 and proc.poll() is None:  # both workers drive a run
-        assert time.monotonic() < deadline
-        time.sleep(0.2)
-    assert proc.poll() is None, "the sweep ended before its workers drove two runs at once"
-    os.killpg(proc.pid, signal.SIGINT)
-    _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stderr[-3000:]
-    assert "Traceback" not in stderr, stderr[-3000:]
+    args = [
+        "pipelines.train",
+        "--multirun",
+        "method=rules_only,mobil",
+        "seed=0,1",
+        "env=smoke",
+        "test.episodes=40",
+        "hydra.launcher.n_jobs=2",
+        f"tracking.uri=sqlite:///{db}",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    ]
+    _ctrl_c_when(spawn, args, lambda: _running_point_runs(db) >= 2)  # both workers drive one
     assert _running_point_runs(db) == 0
     client = tracking.connect(f"sqlite:///{db}")
     experiments = [e.experiment_id for e in client.search_experiments()]
@@ -282,39 +274,20 @@ def test_ctrl_c_in_a_parallel_sweep_leaves_no_run_running(tmp_path, spawn):
 @pytest.mark.timeout(600)
 def test_ctrl_c_in_reproduce_lets_its_sweep_record_it_and_exits_130(tmp_path, spawn):
     db = tmp_path / "mlflow.db"
-    proc = spawn(
-        [
-            sys.executable,
-            "-m",
-            "pipelines.reproduce",
-            "experiments=[smoke_calibration]",
-            "jobs=2",
-            "report=false",
-            f'archive_overrides=["dir={tmp_path / "runs"}"]',
-            f'train_overrides=["hydra.sweep.dir={tmp_path / "sweep"}","test.episodes=10"]',
-            f"timing_file={tmp_path / 'timing.json'}",
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "SDL_VIDEODRIVER": "dummy", "MLFLOW_TRACKING_URI": f"sqlite:///{db}"},
-    )
-    deadline = time.monotonic() + 400
-    while _running_point_runs(db) < 1 and proc.poll() is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.2)
-    assert proc.poll() is None, "reproduce ended before its sweep drove a run"
-    os.killpg(proc.pid, signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stderr[-3000:]
-    assert "Traceback" not in stderr, stderr[-3000:]
+    args = [
+        "pipelines.reproduce",
+        "experiments=[smoke_calibration]",
+        "jobs=2",
+        "report=false",
+        f'archive_overrides=["dir={tmp_path / "runs"}"]',
+        f'train_overrides=["hydra.sweep.dir={tmp_path / "sweep"}","test.episodes=10"]',
+        f"timing_file={tmp_path / 'timing.json'}",
+    ]
+    uri = {"MLFLOW_TRACKING_URI": f"sqlite:///{db}"}
+    stdout, stderr = _ctrl_c_when(spawn, args, lambda: _running_point_runs(db) >= 1, uri)
     assert "=== sweep smoke_calibration: interrupted after " in stdout
     assert "lcbench-train: sweep " in stderr  # the sweep said what finished: it was not killed
     told = [line for line in stderr.splitlines() if line.startswith("lcbench-reproduce: ")]
-    assert told == [
-        "lcbench-reproduce: interrupted; rerun the same command: finished runs are skipped,"
-        " interrupted ones resume"
-    ]
+    assert told == [f"lcbench-reproduce: interrupted; {_common.RESUME_HINT}"]
     assert _running_point_runs(db) == 0
     assert not (tmp_path / "timing.json").exists()  # a timing is of a whole reproduce
