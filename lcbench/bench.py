@@ -826,9 +826,13 @@ def format_peer(peer: PeerThroughput | None) -> list[str]:
     ]
 
 
-GOALS = (  # (what, numerator, denominator, goal): issue 11, by agent-decisions per CPU-second
+# (what, numerator, denominator, goal): issue 11, by agent-decisions per CPU-second. Its "2.5x
+# today's (and SB3's)" at K = 5: today's single-seed path was at SB3's parity when the issue was
+# filed, and has since sped up itself (the compiled traffic core), so the ratio to K = 1 of the
+# same run shows batching's own gain (no goal) and SB3, measured beside it, carries the goal.
+GOALS = (
     ("K=1 paper learner over SB3", ("paper", 1), "sb3", 1.3),
-    ("K=5 paper learner over K=1 (today's path)", ("paper", 5), ("paper", 1), 2.5),
+    ("K=5 paper learner over K=1 (batching's own gain)", ("paper", 5), ("paper", 1), None),
     ("K=5 paper learner over SB3", ("paper", 5), "sb3", 2.5),
     ("K=5 code learner over K=1", ("code", 5), ("code", 1), 4.0),
 )
@@ -871,10 +875,14 @@ def format_goals(results: list[BatchedThroughput], peer: PeerThroughput | None) 
         rates["sb3"] = peer.decisions_per_cpu_s
     lines = ["Goals (issue 11), by agent-decisions per CPU-second:"]
     for what, top, bottom, goal in GOALS:
+        wanted = "" if goal is None else f"goal >= {goal}x"
         if top not in rates or bottom not in rates:
-            lines.append(f"  {what}: not measured (goal >= {goal}x)")
+            lines.append(f"  {what}: not measured" + (f" ({wanted})" if wanted else ""))
             continue
         ratio = rates[top] / rates[bottom]
+        if goal is None:
+            lines.append(f"  {what}: {ratio:.2f}x")
+            continue
         verdict = "met" if ratio >= goal else "not met"
         lines.append(f"  {what}: {ratio:.2f}x (goal >= {goal}x): {verdict}")
     return lines

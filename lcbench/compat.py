@@ -1,10 +1,9 @@
 """The few private parts of lcbench's dependencies that it relies on, in one place.
 
 Each is used where the public API would cost what lcbench set out to save (a TensorDict index per
-replay sample, numpy's `clip` wrapper per simulation step) or has no public form (the exception a
-failed Hydra job returned). They are checked against the versions they were written for when
-this module is imported: outside the pinned range, the import fails with one line naming the
-package, instead of a wrong result later.
+replay sample) or has no public form (the exception a failed Hydra job returned). They are
+checked against the versions they were written for when this module is imported: outside the
+pinned range, the import fails with one line naming the package, instead of a wrong result later.
 """
 
 from __future__ import annotations
@@ -42,11 +41,6 @@ def check_versions() -> None:
 
 check_versions()
 
-try:  # np.clip's ufunc, without the Python wrapper's overhead (~2 us per call)
-    from numpy._core.umath import clip as clip_ufunc
-except ImportError:  # numpy < 2
-    from numpy.core.umath import clip as clip_ufunc
-
 
 def storage_tensordict(buffer):
     """The TensorDict a TorchRL `LazyTensorStorage` keeps its rows in, for gathering rows with
@@ -59,4 +53,4 @@ def failed_job_exception(job_return) -> BaseException:
     return job_return._return_value
 
 
-__all__ = ["PINNED", "check_versions", "clip_ufunc", "failed_job_exception", "storage_tensordict"]
+__all__ = ["PINNED", "check_versions", "failed_job_exception", "storage_tensordict"]

@@ -131,7 +131,7 @@ def test_goals_say_met_or_not_met():
     results = [run("paper", 1, 0.5), run("paper", 5, 0.5), run("code", 1, 1.0), run("code", 5, 4.0)]
     lines = "\n".join(bench.format_goals(results, peer))
     assert "K=1 paper learner over SB3: 2.00x (goal >= 1.3x): met" in lines
-    assert "K=5 paper learner over K=1 (today's path): 5.00x (goal >= 2.5x): met" in lines
+    assert "K=5 paper learner over K=1 (batching's own gain): 5.00x\n" in lines
     assert "K=5 paper learner over SB3: 10.00x (goal >= 2.5x): met" in lines
     assert "K=5 code learner over K=1: 1.25x (goal >= 4.0x): not met" in lines
 

@@ -116,9 +116,11 @@ def random_scene(seed: int, count: int = 24):
     return road, ego, vehicles
 
 
-def test_decisions_match_idm_vehicle_act_on_random_scenes():
-    changes = aborts = clipped = mid_change = 0
-    for seed in range(150):
+def decide_like_idm_vehicles(seeds) -> dict[str, int]:
+    """The fast core's decisions on random scenes against highway-env's own IDM/MOBIL (the
+    same targets, timers, accelerations and steering); how often each rule fired."""
+    counts = {"changes": 0, "aborts": 0, "clipped": 0, "mid_change": 0}
+    for seed in seeds:
         road, ego, vehicles = random_scene(seed)
         fast = FastTraffic(make_road(), PARAMS, np.random.default_rng(0))  # its own road
         fast.load_vehicles(ego, vehicles)
@@ -133,12 +135,28 @@ def test_decisions_match_idm_vehicle_act_on_random_scenes():
             assert acceleration[k] == pytest.approx(vehicle.action["acceleration"], abs=1e-9)
             assert steering[k] == pytest.approx(vehicle.action["steering"], abs=1e-9)
             assert fast.core.timer[rows[k]] == pytest.approx(vehicle.timer, abs=1e-12)
-            changes += before[k] == vehicle.lane_index[2] != expected_target
-            aborts += before[k] != vehicle.lane_index[2] == expected_target
-            mid_change += vehicle.lane_index[2] != expected_target
-            clipped += abs(vehicle.action["acceleration"]) == IDMVehicle.ACC_MAX
+            counts["changes"] += before[k] == vehicle.lane_index[2] != expected_target
+            counts["aborts"] += before[k] != vehicle.lane_index[2] == expected_target
+            counts["mid_change"] += vehicle.lane_index[2] != expected_target
+            counts["clipped"] += abs(vehicle.action["acceleration"]) == IDMVehicle.ACC_MAX
+    return counts
+
+
+def test_decisions_match_idm_vehicle_act_on_random_scenes():
+    counts = decide_like_idm_vehicles(range(150))
     # The scenes exercise every rule: MOBIL changes, aborts, the ACC_MAX clip, both lanes' IDM.
-    assert changes > 20 and aborts > 5 and clipped > 20 and mid_change > 300
+    assert counts["changes"] > 20 and counts["aborts"] > 5
+    assert counts["clipped"] > 20 and counts["mid_change"] > 300
+
+
+def test_polite_mobil_matches_idm_vehicle_act(monkeypatch):
+    """highway-env's politeness is 0, so MOBIL's followers' term never counts in a run; with
+    it set, the fast core weighs the old and new followers as IDMVehicle does."""
+    monkeypatch.setattr(IDMVehicle, "POLITENESS", 0.5)
+    polite = decide_like_idm_vehicles(range(60))
+    monkeypatch.setattr(IDMVehicle, "POLITENESS", 0.0)
+    selfish = decide_like_idm_vehicles(range(60))
+    assert polite["changes"] > 5 and polite["changes"] != selfish["changes"]
 
 
 def _core_pair(seed: int, ego_speed: float = 20.0):

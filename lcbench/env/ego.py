@@ -9,9 +9,9 @@ published code's planning lag. This is lcbench's rule, not the published code's,
 (docs/paper.md) looks at the target lane only, centre to centre, holds the speed behind a
 faster car and acts through a 1 s planned path.
 
-`speed_command` is written with numpy operations, so the stock core's `EgoVehicle` (one
-highway-env vehicle) and the fast core's ego rows (arrays, `lcbench.env.fast_traffic`) compute
-it alike.
+`speed_command` is compiled (numba, `lcbench.env.traffic_kernels.jit`), so the stock core's
+`EgoVehicle` (one highway-env vehicle, calling it from Python) and the fast core's ego rows (its
+kernels, calling it per row) compute it alike.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from lcbench.env.traffic import lane_band
+from lcbench.env.traffic_kernels import jit, maximum, minimum
 
 MPH = 0.44704
 """Metres per second in one mile per hour."""
@@ -31,17 +32,41 @@ MPH = 0.44704
 LeaderFn = Callable[[float, int], "tuple[float, float] | None"]
 
 
+@jit
 def clip_command(command, speed, cruise, dt):
     """An acceleration that neither passes the target speed nor reverses, within one step."""
     upper = (cruise - speed) / dt
     lower = -speed / dt
-    return np.minimum(np.maximum(command, lower), upper)
+    return minimum(maximum(command, lower), upper)
 
 
+@jit
 def speed_command(speed, gap, lead_speed, cruise, accel, follow, dt):
     """The rule's acceleration; `gap` is bumper to bumper to the car ahead (inf: none)."""
-    slow_down = (gap < follow) & ((lead_speed < speed) | (gap < 0.5 * follow))
-    return clip_command(np.where(slow_down, -accel, accel), speed, cruise, dt)
+    slow_down = gap < follow and (lead_speed < speed or gap < 0.5 * follow)
+    return clip_command(-accel if slow_down else accel, speed, cruise, dt)
+
+
+@jit
+def speed_commands(speed, gap, lead_speed, cruise, accel, follow, dt, active):
+    """`speed_command` of K egos (arrays), 0 for those that wait (`active` False)."""
+    out = np.zeros(len(speed))
+    for k in range(len(speed)):
+        if active[k]:
+            out[k] = speed_command(
+                speed[k], gap[k], lead_speed[k], cruise[k], accel[k], follow[k], dt
+            )
+    return out
+
+
+@jit
+def clip_commands(command, speed, cruise, dt, active):
+    """`clip_command` of K egos (arrays), 0 for those that wait."""
+    out = np.zeros(len(speed))
+    for k in range(len(speed)):
+        if active[k]:
+            out[k] = clip_command(command[k], speed[k], cruise[k], dt)
+    return out
 
 
 def code_leader(ego_x, ego_speed, target, car_x, car_speed, car_lane, valid, follow, lag_s):

@@ -44,27 +44,21 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from lcbench.compat import clip_ufunc as _clip
 from lcbench.env import idm
+from lcbench.env import traffic_kernels as kernels
 from lcbench.env.ego import (
     EgoVehicle,
-    clip_command,
+    clip_commands,
     code_leader,
     code_speed_command,
-    speed_command,
+    speed_commands,
 )
 from lcbench.env.traffic import StepEvents, TrafficCore, TrafficParams, TrafficSnapshot, lane_of
 
 _FIELDS = ("x", "y", "h", "v", "tv", "delta", "timer", "ix", "iy", "length", "width", "diag")
 _INT_FIELDS = ("lane", "tlane", "uid", "lap")
 _BOOL_FIELDS = ("pending", "wreck")  # an impact to apply at the next step; a struck car
-_PAD = np.array([-2, -2])
 BOX_M = (5.5, 2.5)  # the published code's collision box, |dx| and |dy| centre to centre
-
-
-def _not_zero(a: np.ndarray, eps: float = 1e-2) -> np.ndarray:
-    """`utils.not_zero`, elementwise."""
-    return np.where(np.abs(a) > eps, a, np.where(a >= 0, eps, -eps))
 
 
 def road_geometry(road: Road) -> tuple:
@@ -91,6 +85,9 @@ class FastLaps:
         self.max_steering = float(vehicle.MAX_STEERING_ANGLE)
         self.views: list[FastTraffic | None] = [None] * laps
         self.ego_crashed = np.zeros(laps, dtype=bool)
+        self._all_active = np.ones(laps, dtype=bool)
+        self.missing = np.zeros(laps, dtype=np.int64)  # each lap's cars it could not respawn
+        self._decide_constants: np.ndarray | None = None
         # the published code's world, as options (one per core: every lap has the same config)
         self.sees_ego, self.struck_stay, self.box = True, False, False
         self.code_rule, self.lag_s, self.lag_steps = False, 0.0, 0
@@ -100,7 +97,6 @@ class FastLaps:
         self.cruise, self.accel, self.follow = np.zeros(laps), np.zeros(laps), np.zeros(laps)
         self.dt = 1.0
         self._next_uid = 1
-        self._pairs: dict[tuple, tuple] = {}
         self._delta_cache: tuple | None = None
         self._lists: tuple | None = None
         self._resize(0)
@@ -227,14 +223,10 @@ class FastLaps:
     def step(self, active: np.ndarray, dt: float) -> list[StepEvents | None]:
         """Act, integrate, collide and resolve for the laps where `active` (K,) is True; the
         other laps' rows stay as they are. Returns each active lap's events (None elsewhere)."""
-        everyone = bool(active.all())
         ego_acc = self._ego_acceleration(active)  # the egos act first, as in Road.act
-        acceleration = np.concatenate((ego_acc, self.decide(None if everyone else active)))
-        steering = self._steering(np.arange(len(self.x)), self.tlane)
-        if self.struck_stay and self.wreck.any():  # Vehicle.clip_actions of a crashed car
-            acceleration = np.where(self.wreck, -1.0 * self.v, acceleration)
-            steering = np.where(self.wreck, 0.0, steering)
-        self._integrate(acceleration, steering, dt, None if everyone else active[self.lap])
+        acceleration = np.concatenate((ego_acc, self.decide(active)))
+        steering = self._steering(None, self.tlane, self.struck_stay)
+        self._integrate(acceleration, steering, dt, active)
         self._lists = None
         crashed = self._collide(dt, active)
         busy = self._laps_to_resolve(active, crashed)
@@ -251,16 +243,13 @@ class FastLaps:
 
     def _laps_to_resolve(self, active: np.ndarray, crashed: dict) -> np.ndarray:
         """Laps with something to resolve: a crash, a missing car, a car out of its window."""
-        busy = self.ego_crashed.copy()
-        busy[list(crashed)] = True
-        busy |= np.array([view._missing > 0 for view in self.views])
-        traffic = self._traffic
-        if len(traffic):
-            window = self.views[0].params.window
-            gap = self.x[traffic] - self.x[self.lap[traffic]]
-            out = (gap < window[0]) | (gap > window[1])
-            busy[self.lap[traffic[out]]] = True
-        return busy & active
+        lo, hi = self.views[0].params.window
+        busy = kernels.laps_to_resolve(
+            self.x, self.lap, float(lo), float(hi), self.ego_crashed, self.missing, active
+        )
+        for lap in crashed:
+            busy[lap] = active[lap]
+        return busy
 
     def _ego_acceleration(self, active: np.ndarray) -> np.ndarray:
         """EgoVehicle.act's speed rule for every ego row: lcbench's behind its nearest leader,
@@ -268,8 +257,9 @@ class FastLaps:
         k, v = self.laps, self.v[: self.laps]
         if not self.code_rule:
             gap, lead_speed = self._ego_gaps()
-            acc = speed_command(v, gap, lead_speed, self.cruise, self.accel, self.follow, self.dt)
-            return np.where(active, acc, 0.0)
+            return speed_commands(
+                v, gap, lead_speed, self.cruise, self.accel, self.follow, self.dt, active
+            )
         t = self._traffic
         bands = np.array(self._row_lists()[4])
         ahead, lead = code_leader(
@@ -292,286 +282,105 @@ class FastLaps:
             self.plan_at[laps] = (at + 1) % self.lag_steps
             command = np.zeros(k)
             command[laps] = planned
-        return np.where(active, clip_command(command, v, self.cruise, self.dt), 0.0)
+        return clip_commands(command, v, self.cruise, self.dt, active)
 
     def _ego_gaps(self) -> tuple[np.ndarray, np.ndarray]:
         """Bumper-to-bumper gap and speed of each ego's nearest traffic car ahead in its band or
         its target lane (the first in list order among equals; the lower lane on a tie; inf
         where none), as EgoVehicle.gap_ahead with the traffic core's `leader`."""
-        k, traffic = self.laps, self._traffic
-        if not len(traffic):
-            inf = np.full(k, np.inf)
-            return inf, inf
-        lanes = np.array(self._row_lists()[4])
-        band, target = lanes[:k], self.tlane[:k]
-        dx = self.x[traffic][None, :] - self.x[:k, None]
-        ahead = (dx > 0) & (self.lap[traffic][None, :] == np.arange(k)[:, None])
-        t_band = lanes[traffic][None, :]
-        best, best_speed = np.full(k, np.inf), np.full(k, np.inf)
-        for lane in (np.minimum(band, target), np.maximum(band, target)):
-            d = np.where(ahead & (t_band == lane[:, None]), dx, np.inf)
-            first = d.argmin(axis=1)
-            dmin = d[np.arange(k), first]
-            better = dmin < best
-            best = np.where(better, dmin, best)
-            best_speed = np.where(better, self.v[traffic[first]], best_speed)
-        return best - self.length[:k], best_speed
+        return kernels.ego_gaps(self.x, self.y, self.v, self.lap, self.tlane, self.length,
+                                self.laps, self._lane_width_list[0], self.n_lanes)  # fmt: skip
 
     # ------------------------------------------------------------------ traffic decisions
-    def _neighbours(self, qrow: np.ndarray, qlane: np.ndarray):
-        """Front and rear rows (-1 when none) of each query (row, lane), as neighbour_vehicles.
-
-        A vehicle is on a lane when its centre is within half a lane width plus 1 m of the lane
-        centre, so one mid lane-change is seen in both lanes. Entries sorted by (lap, lane, x)
-        and one searchsorted answer every query; the padding at the end answers "none" both
-        past the last entry and before the first (index -1).
-        """
-        x = self.x
-        rows, lanes = np.nonzero(np.abs(self.y[:, None] - self.lane_y) <= self.band_half)
-        if not self.sees_ego:  # the traffic's IDM and MOBIL do not know the egos are there
-            keep = rows >= self.laps
-            rows, lanes = rows[keep], lanes[keep]
-        groups = self.lap[rows] * self.n_lanes + lanes
-        keys = groups * self._key_span + x[rows]
-        order = keys.argsort(kind="stable")
-        srows = np.concatenate((rows[order], _PAD))
-        sgroups = np.concatenate((groups[order], _PAD))
-        qgroup = self.lap[qrow] * self.n_lanes + qlane
-        pos = keys[order].searchsorted(qgroup * self._key_span + x[qrow])
-        fpos = pos + (srows[pos] == qrow)
-        front = np.where(sgroups[fpos] == qgroup, srows[fpos], -1)
-        rpos = pos - 1
-        rear = np.where(sgroups[rpos] == qgroup, srows[rpos], -1)
-        return front, rear
-
-    def _idm(self, e, f, delta, k: dict, none_behind: bool = True) -> np.ndarray:
-        """IDMVehicle.acceleration of rows e behind rows f (-1: none).
-
-        delta is the exponent of the vehicle doing the computing, one per evaluation, or None
-        when every vehicle has the same (then the free-road term comes precomputed per row).
-        """
-        ve = k["v"][e]
-        free = k["free"][e] if delta is None else idm.free_road(k["ratio"][e], delta)
-        gap = np.maximum(k["x"][f] - k["x"][e], idm.MIN_GAP)  # fronts are never behind
-        dv = (k["vx"][e] - k["vx"][f]) * k["c"][e] + (k["vy"][e] - k["vy"][f]) * k["s"][e]
-        acc = free - np.where(f < 0, 0.0, idm.interaction(ve, dv, gap))
-        if none_behind:
-            acc[e < 0] = 0.0
-        return acc
-
     def decide(self, active: np.ndarray | None = None) -> np.ndarray:
         """IDMVehicle.act for every traffic row: updates target lanes and timers in place, for
         the rows of `active` laps only (None: all). Returns the traffic rows' acceleration
-        commands; their steering follows from the target lanes (`_steering`)."""
-        n, laps = len(self.x), self.laps
-        traffic = self._traffic
-        if not len(traffic):
+        commands; their steering follows from the target lanes (`_steering`).
+
+        MOBIL's `change_lane_policy` (timer, side lanes, politeness, minimum gain, maximum
+        imposed braking; the right lane wins when both qualify), the abort rule in list order
+        (a vehicle earlier in the list has already acted this step), IDM behind the
+        `neighbour_vehicles` leader (a vehicle is on a lane when its centre is within half a
+        lane width plus 1 m of the lane centre, so one mid lane-change is seen in both lanes),
+        the min over current and target lane while changing, the ACC_MAX clip: see
+        `kernels.decide`. Here: the functions the kernel must not compute (cos, sin, power)."""
+        if len(self.x) == self.laps:
             return np.zeros(0)
-        x, v, h, lane, tlane = self.x, self.v, self.h, self.lane, self.tlane
-        c, s = np.cos(h), np.sin(h)
-        tv = _clip(self.tv, 0.0, self.speed_limit[lane])
-        # abs(not_zero(tv)) is max(tv, 0.01) for tv >= 0.
-        ratio = np.maximum(v, 0.0) / np.maximum(tv, idm.MIN_GAP)
-        k = {"x": x, "v": v, "c": c, "s": s, "vx": v * c, "vy": v * s, "ratio": ratio}
-        uniform = self._uniform_delta()
-        if uniform is not None:
-            k["free"] = idm.free_road(ratio, uniform)
-        t_lane, t_tlane = lane[laps:], tlane[laps:]
-        moving = t_lane != t_tlane
-        firing = ~moving & (self.timer[laps:] > self.change_delay)
-        if active is not None:  # a lap that waits neither changes its mind nor resets timers
-            mine = active[self.lap[laps:]]
-            moving, firing = moving & mine, firing & mine
-        if self.struck_stay:  # IDMVehicle.act returns at once for a crashed vehicle
-            wrecks = self.wreck[laps:]
-            moving, firing = moving & ~wrecks, firing & ~wrecks
-        changing = moving.nonzero()[0] + laps
-        firing = firing.nonzero()[0] + laps
-        nf, nc = len(firing), len(changing)
-        nt = n - laps
-        polite = self.politeness != 0 and nf > 0
-
-        # One neighbour query for all: own lane, target lane (changing), both side lanes (firing).
-        if nf or nc:
-            side = lane[firing]
-            qrow = np.concatenate((traffic, changing, firing, firing))
-            qlane = np.concatenate((t_lane, tlane[changing], side - 1, side + 1))
+        c, s = np.cos(self.h), np.sin(self.h)
+        ratio = kernels.speed_ratio(self.v, self.tv, self.lane, self.speed_limit)
+        deltas, didx = self._deltas()
+        if len(deltas) == 1:
+            free = idm.free_road(ratio, float(deltas[0]))[:, None]
         else:
-            qrow, qlane = traffic, t_lane
-        front, rear = self._neighbours(qrow, qlane)
-        own_front = front[:nt]
+            free = idm.free_road(ratio[:, None], deltas[None, :])
+        if active is None:
+            active = self._all_active
+        return kernels.decide(
+            self.x, self.y, self.v, c, s, free, didx, self.lane, self.tlane, self.timer,
+            self.lap, active, self.wreck, self.lane_y, self.lane_width, self.band_half,
+            self._constants, self._flags,
+        )  # fmt: skip
 
-        # One IDM evaluation for all the accelerations needed; the computing vehicle's DELTA.
-        if nf or nc:
-            side_front, side_rear = front[nt + nc :], rear[nt + nc :]
-            side_self = np.concatenate((firing, firing))
-            e_parts = [traffic, changing, side_rear, side_rear, side_self]
-            f_parts = [own_front, front[nt : nt + nc], side_front, side_self, side_front]
-            d_parts = [traffic, changing, side_self, side_self, side_self]
-            if polite:
-                own_rear = rear[firing - laps]
-                e_parts += [own_rear, own_rear]
-                f_parts += [firing, own_front[firing - laps]]
-                d_parts += [firing, firing]
-            e, f = np.concatenate(e_parts), np.concatenate(f_parts)
-            delta = None if uniform is not None else self.delta[np.concatenate(d_parts)]
-        else:
-            e, f = traffic, own_front
-            delta = None if uniform is not None else self.delta[traffic]
-        acc = self._idm(e, f, delta, k, none_behind=nf > 0)  # only side lanes lack a rear
-        a_own = acc[:nt]
-        new_tlane = tlane
-        changers = []
-        if nf:
-            new_tlane, changers = self._mobil(firing, a_own, acc[nt + nc :], 2 * nf)
-        if nc:
-            new_tlane = self._abort(changing, new_tlane, k)
-
-        # Acceleration: own lane, and the min with the target lane while changing.
-        final = a_own
-        if nc:  # still changing (not aborted): the min with the target lane's
-            still = (new_tlane[changing] != lane[changing]).nonzero()[0]
-            if len(still):
-                rows = changing[still] - laps
-                final[rows] = np.minimum(final[rows], acc[nt : nt + nc][still])
-        for row, value in changers:  # new changers: the min with the new leader's
-            if value < final[row - laps]:
-                final[row - laps] = value
-        self.tlane = new_tlane
-        return _clip(final, -self.acc_max, self.acc_max)
-
-    def _uniform_delta(self) -> float | None:
-        """The IDM exponent when all traffic shares it (the usual case), else None."""
+    def _deltas(self) -> tuple[np.ndarray, np.ndarray]:
+        """The traffic's distinct IDM exponents and each row's index among them (one, the
+        usual case: every car has IDMVehicle's)."""
         if self._delta_cache is None:
-            d = self.delta[self.laps :]
-            self._delta_cache = (float(d[0]) if len(d) and (d == d[0]).all() else None,)
-        return self._delta_cache[0]
+            deltas, index = np.unique(self.delta[self.laps :], return_inverse=True)
+            didx = np.zeros(len(self.x), dtype=np.int64)
+            didx[self.laps :] = index
+            self._delta_cache = (deltas, didx)
+        return self._delta_cache
 
-    def _mobil(self, firing: np.ndarray, a_own: np.ndarray, acc: np.ndarray, m: int):
-        """change_lane_policy's MOBIL part for the (few) rows whose timer fired, in Python.
+    @property
+    def _constants(self) -> np.ndarray:
+        """`kernels.decide`'s numbers (fixed for the core's life, read once)."""
+        if self._decide_constants is None:
+            self._decide_constants = np.array(
+                [
+                    self.laps,
+                    self.n_lanes,
+                    self._key_span,
+                    self.change_delay,
+                    self.politeness,
+                    self.min_gain,
+                    self.max_braking,
+                    self.acc_max,
+                    self.x0,
+                    self.lane_length + AbstractLane.VEHICLE_LENGTH,
+                ]
+            )
+        return self._decide_constants
 
-        acc holds, for the left then the right side of each firing row: the new follower's
-        acceleration now, the same behind the changer, the changer's own behind its new leader,
-        then (with politeness) the old follower's now and after. The right lane wins when both
-        qualify, as the stock loop assigns left first and then right. Returns the new target
-        lanes and, per changer, its row and its acceleration behind the new leader.
-        """
-        nf = len(firing)
-        accl = acc.tolist()
-        nfa, nfpa, spa = accl[:m], accl[m : 2 * m], accl[2 * m : 3 * m]
-        rows = firing.tolist()
-        lanes = self.lane[firing].tolist()
-        xs, ys, vs = self.x[firing].tolist(), self.y[firing].tolist(), self.v[firing].tolist()
-        own = a_own[firing - self.laps].tolist()
-        lane_y, lane_width = self._lane_y_list, self._lane_width_list
-        s_max = self.lane_length + AbstractLane.VEHICLE_LENGTH
-        targets = self.tlane.copy()
-        changers = []
-        for k, row in enumerate(rows):
-            lane, chosen = lanes[k], -1
-            s_local = xs[k] - self.x0
-            for q, side in ((k, lane - 1), (nf + k, lane + 1)):
-                if not 0 <= side < self.n_lanes:
-                    continue
-                if not (abs(ys[k] - lane_y[side]) <= 2 * lane_width[side] and 0 <= s_local < s_max):
-                    continue  # is_reachable_from
-                if abs(vs[k]) < 1:
-                    continue
-                if nfpa[q] < -self.max_braking:
-                    continue
-                jerk = spa[q] - own[k]
-                if self.politeness != 0:
-                    ofa, ofpa = accl[3 * m + k], accl[3 * m + nf + k]
-                    jerk = jerk + self.politeness * (nfpa[q] - nfa[q] + ofpa - ofa)
-                if jerk < self.min_gain:
-                    continue
-                chosen = q
-            if chosen >= 0:
-                targets[row] = lane - 1 if chosen < nf else lane + 1
-                changers.append((row, spa[chosen]))
-        self.timer[firing] = 0.0
-        return targets, changers
+    @property
+    def _flags(self) -> tuple[bool, bool]:
+        return (self.sees_ego, self.struck_stay)
 
-    def _abort(self, changing: np.ndarray, post: np.ndarray, k: dict) -> np.ndarray:
-        """The abort rule, in list order: who changes into my target lane just ahead of me?
-
-        A vehicle earlier in the list has already acted this step (its new target counts), a
-        later one has not; an abort changes what later vehicles see, so a rare second pass
-        redoes the candidates one by one. Only vehicles of the same lap count.
-        """
-        pre = self.tlane
-        n = len(self.x)
-        cols = np.arange(n)
-        mine = pre[changing]
-        d = self.x[None, :] - self.x[changing, None]
-        ve = self.v[changing, None]
-        dv = (k["vx"][changing, None] - k["vx"][None, :]) * k["c"][changing, None] + (
-            k["vy"][changing, None] - k["vy"][None, :]
-        ) * k["s"][changing, None]
-        d_star = idm.DISTANCE_WANTED + ve * idm.TIME_WANTED + ve * dv / idm.SQRT_AB2
-        close = (0 < d) & (d < d_star) & (cols[None, :] != changing[:, None])
-        close &= self.lane[None, :] != mine[:, None]
-        if not self.sees_ego:
-            close &= cols[None, :] >= self.laps
-        if self.laps > 1:
-            close &= self.lap[None, :] == self.lap[changing, None]
-        effective = np.where(cols[None, :] < changing[:, None], post[None, :], pre[None, :])
-        abort = (close & (effective == mine[:, None])).any(axis=1)
-        if not abort.any():
-            return post
-        if len(changing) == 1:
-            post = post.copy()
-            post[changing] = self.lane[changing]
-            return post
-        post = post.copy()
-        for idx, row in enumerate(changing):
-            eff = np.where(cols < row, post, pre)
-            if (close[idx] & (eff == mine[idx])).any():
-                post[row] = self.lane[row]
-        return post
-
-    def _steering(self, rows: np.ndarray, tlane: np.ndarray) -> np.ndarray:
-        """ControlledVehicle.steering_control of `rows` towards their target lanes `tlane`."""
-        v, h = self.v[rows], self.h[rows]
-        lateral = self.y[rows] - self.lane_y[tlane]
-        v_nz = v if len(v) and v.min() > 1e-2 else _not_zero(v)
-        heading_command = np.arcsin(_clip(-self.kp_lateral * lateral / v_nz, -1.0, 1.0))
-        heading_ref = self.lane_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
-        rate = self.kp_heading * (((heading_ref - h) + np.pi) % (2 * np.pi) - np.pi)
-        slip = np.arcsin(_clip(self._half_length[rows] / v_nz * rate, -1.0, 1.0))
-        steering = np.arctan(2 * np.tan(slip))
-        return _clip(steering, -self.max_steering, self.max_steering)
+    def _steering(self, rows: np.ndarray | None, tlane: np.ndarray, wrecks_stop: bool = False):
+        """ControlledVehicle.steering_control of `rows` (None: all) towards their target lanes
+        `tlane` (with `wrecks_stop`, Vehicle.clip_actions' 0 for a crashed car)."""
+        y, v, h, half, wreck = self.y, self.v, self.h, self._half_length, self.wreck
+        if rows is not None:
+            y, v, h, half, wreck = y[rows], v[rows], h[rows], half[rows], wreck[rows]
+        v_nz, lateral = kernels.steering_lateral(y, v, tlane, self.lane_y, self.kp_lateral)
+        slip = kernels.steering_heading(
+            np.arcsin(lateral), h, v_nz, half, self.lane_heading, self.kp_heading
+        )
+        steering = np.arctan(2 * np.tan(np.arcsin(slip)))
+        return kernels.clip_steering(steering, self.max_steering, wreck, wrecks_stop)
 
     # ------------------------------------------------------------------ dynamics
-    def _integrate(self, acceleration, steering, dt: float, moving: np.ndarray | None) -> None:
-        """Vehicle.step (bicycle model, impacts, lane) of every row, IDMVehicle.step's timer of
-        the traffic; with `moving` (a row mask), the other rows stay as they are."""
-        v = self.v
-        if v.max() > Vehicle.MAX_SPEED or v.min() < Vehicle.MIN_SPEED:  # clip_actions
-            acceleration = np.where(
-                v > Vehicle.MAX_SPEED,
-                np.minimum(acceleration, 1.0 * (Vehicle.MAX_SPEED - v)),
-                np.where(
-                    v < Vehicle.MIN_SPEED,
-                    np.maximum(acceleration, 1.0 * (Vehicle.MIN_SPEED - v)),
-                    acceleration,
-                ),
-            )
-        step = dt if moving is None else np.where(moving, dt, 0.0)
+    def _integrate(self, acceleration, steering, dt: float, active: np.ndarray) -> None:
+        """Vehicle.step (clip_actions, bicycle model, impacts, lane) of every row, IDMVehicle.step's
+        timer of the traffic; the rows of laps not `active` stay as they are."""
+        kernels.clip_actions(acceleration, self.v, self.wreck, self.struck_stay,
+                             Vehicle.MAX_SPEED, Vehicle.MIN_SPEED)  # fmt: skip
         beta = np.arctan(1 / 2 * np.tan(steering))
         course = self.h + beta
-        self.x += v * np.cos(course) * step
-        self.y += v * np.sin(course) * step
-        if self._any_pending:
-            hit = self.pending.nonzero()[0]
-            if moving is not None:
-                hit = hit[moving[hit]]
-            self.x[hit] += self.ix[hit]
-            self.y[hit] += self.iy[hit]
-        self.h += v * np.sin(beta) / self._half_length * step
-        self.v += acceleration * step
-        self.timer += step
-        self.lane = np.abs(self.y[:, None] - self.lane_y).argmin(axis=1)
+        kernels.integrate(
+            self.x, self.y, self.h, self.v, self.timer, self.lane, np.cos(course), np.sin(course),
+            np.sin(beta), acceleration, self._half_length, dt, active, self.lap, self.pending,
+            self.ix, self.iy, self.lane_y,
+        )  # fmt: skip
 
     def _row_lists(self) -> tuple[list, ...]:
         """x, y, heading, speed and centre lane of every row as Python lists (scalar work)."""
@@ -586,28 +395,12 @@ class FastLaps:
             )
         return self._lists
 
-    def _pair_index(self) -> tuple:
-        """Pairs (i < j) of rows of the same lap, in list order."""
-        key = (len(self.x), self.lap.tobytes())
-        if key not in self._pairs:
-            if len(self._pairs) > 64:
-                self._pairs.clear()
-            i, j = np.triu_indices(len(self.x), 1)
-            same = self.lap[i] == self.lap[j]
-            i, j = i[same], j[same]
-            self._pairs[key] = (i, j, i.tolist(), j.tolist())
-        return self._pairs[key]
-
     def _collide(self, dt: float, active: np.ndarray) -> dict[int, list[int]]:
         """Road.step's pairwise handle_collisions in the active laps; the crashed traffic rows
         per lap (the egos' crashes go to `ego_crashed`).
 
-        Pairs come in list order (i < j). A vectorised |dx| bound leaves a few pairs; each then
-        gets highway-env's circle pre-check (with the first vehicle's speed, as highway-env's),
-        and a cheap exact exclusion: the first vehicle's lateral axis is one of the separating-
-        axis test's own, so a pair it separates with room to spare neither intersects nor will.
-        That removes cars side by side in adjacent lanes, nearly all that is left; the rest
-        (a pair near contact, about one step in a hundred) goes to highway-env's own
+        Pairs come in list order (i < j). `kernels.collision_candidates` leaves the pairs near
+        contact (about one step in a hundred); each goes to highway-env's own
         `are_polygons_intersecting`, so its verdict and impact are exactly highway-env's.
         A vehicle with a pending impact crashed while stepping.
         """
@@ -622,36 +415,15 @@ class FastLaps:
                     crashed.append(row)
             self.pending &= ~hit
             self._any_pending = bool(self.pending.any())
-        i, j, il, jl = self._pair_index()
-        x = self.x
-        reach = self._max_diag + float(np.abs(self.v).max()) * dt
-        near = np.abs(x[j] - x[i]) <= reach
-        if not active.all():
-            near &= active[self.lap[i]]
-        near = near.nonzero()[0].tolist()
-        xs, ys, hs, vs, _ = self._row_lists()
-        diag, length, width = self._diag_list, self._length_list, self._width_list
-        for p in near:
-            a, b = il[p], jl[p]
-            dx, dy = xs[b] - xs[a], ys[b] - ys[a]
-            if self.box and a < laps:  # the published code's box, no physics of a contact
-                if abs(dx) < BOX_M[0] and abs(dy) < BOX_M[1]:
-                    self.ego_crashed[a] = True
-                    if b not in crashed:
-                        crashed.append(b)
-                continue
-            if math.sqrt(dx * dx + dy * dy) > (diag[a] + diag[b]) / 2 + vs[a] * dt:
-                continue
-            ca, sa, cb, sb = math.cos(hs[a]), math.sin(hs[a]), math.cos(hs[b]), math.sin(hs[b])
-            va, vb = vs[a] * dt, vs[b] * dt
-            sep = abs(ca * dy - sa * dx)
-            ext = (
-                width[a] / 2
-                + length[b] / 2 * abs(sb * ca - cb * sa)
-                + width[b] / 2 * abs(cb * ca + sb * sa)
-            )
-            closing = abs(ca * (va * sa - vb * sb) - sa * (va * ca - vb * cb))
-            if sep - ext - closing > 1e-6:
+        pairs = kernels.collision_candidates(
+            self.x, self.y, self.h, self.v, self.lap, self.diag, self.length, self.width, active,
+            dt, laps, self.box, BOX_M,
+        )  # fmt: skip
+        for a, b, box_contact in zip(*pairs, strict=True):
+            if box_contact:  # the published code's box, no physics of a contact
+                self.ego_crashed[a] = True
+                if b not in crashed:
+                    crashed.append(b)
                 continue
             hit, will_hit, shift = utils.are_polygons_intersecting(
                 self._polygon(a),
@@ -730,6 +502,15 @@ class FastTraffic(TrafficCore):
         self.core.box = params.collision_shape == "box"
         self._missing = 0
         self._render: dict[int, IDMVehicle] = {}
+
+    @property
+    def _missing(self) -> int:
+        """Cars of this lap's count that found no free slot yet (`FastLaps.missing`)."""
+        return int(self.core.missing[self.lap])
+
+    @_missing.setter
+    def _missing(self, value: int) -> None:
+        self.core.missing[self.lap] = value
 
     # ------------------------------------------------------------------ the ego
     def make_ego(self, lane_index, x: float, speed: float, **rule) -> ArrayEgo:
