@@ -60,7 +60,8 @@ def test_every_bench_section_prints(bench_text):
         "CPU ms per agent-decision by part, K=1 -> K=2:",
         "Goals (issue 11), by agent-decisions per CPU-second:",
         "K=1 paper learner over SB3:",
-        "K=5 paper learner over K=1 (today's path): not measured (goal >= 2.5x)",
+        "K=5 paper learner over K=1 (batching's own gain): not measured\n",
+        "K=5 paper learner over SB3: not measured (goal >= 2.5x)",
         "paper_bf16 learner (paper network, bfloat16 matrix products; per decision 1 gradient",
         "bfloat16 matrix products (agent.precision=bfloat16, an optional speed mode",
     ):
