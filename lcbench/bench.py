@@ -842,9 +842,10 @@ GOALS = (
 BF16_LEARNER = "paper_bf16"
 
 
-def format_precision(results: list[BatchedThroughput]) -> list[str]:
+def format_precision(results: list[BatchedThroughput], native: bool) -> list[str]:
     """The bfloat16 mode beside float32 at each K both were measured at: reported apart, since
-    no goal counts it (the issue's goals are float32's)."""
+    no goal counts it (the issue's goals are float32's). `native`: whether this CPU has
+    bfloat16 units (`network.native_bfloat16`), without which the mode is slower, not faster."""
     rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}
     lines = []
     for (learner, k), rate in rates.items():
@@ -864,6 +865,12 @@ def format_precision(results: list[BatchedThroughput]) -> list[str]:
     return [
         "bfloat16 matrix products (agent.precision=bfloat16, an optional speed mode, never the"
         " reference's; no goal counts it):",
+        "  this CPU "
+        + (
+            "has bfloat16 units (AVX-512 BF16 or AMX)"
+            if native
+            else "has no bfloat16 units: torch emulates them, so the mode is slower here"
+        ),
         *lines,
     ]
 

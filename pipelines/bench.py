@@ -39,6 +39,7 @@ import sys
 from omegaconf import OmegaConf
 
 from lcbench import bench
+from lcbench.agents.network import native_bfloat16
 from lcbench.config import Config
 from lcbench.env import EnvConfig
 from pipelines._common import compose_config, precheck, to_config
@@ -88,7 +89,7 @@ def run(c: BenchConfig, out=print) -> None:
     peer = bench.sb3_throughput(learners["paper"], c.sb3_decisions, c.seed, c.warm_decisions)
     out("\n".join(bench.format_peer(peer)))
     out("\n".join(bench.format_goals(batched, peer)))
-    out("\n".join(bench.format_precision(batched)))
+    out("\n".join(bench.format_precision(batched, native_bfloat16())))
 
 
 def learner_configs(c: BenchConfig) -> dict[str, Config]:

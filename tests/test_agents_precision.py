@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from lcbench import tracking
+from lcbench.agents import network
 from lcbench.agents.dqn import train_dqn
 from lcbench.agents.network import LaneChangeQNet, StackedQNet
 from lcbench.config import Config, validate
@@ -79,3 +80,13 @@ def test_float32_runs_hash_as_before_the_key_existed(monkeypatch):
 
     monkeypatch.setattr(identity, "as_dict", without_precision)  # a Config before the key
     assert (tracking.config_hash(cfg), tracking.config_hash(cfg, "test")) == before
+
+
+def test_bfloat16_without_native_units_warns_in_one_line(monkeypatch):
+    assert isinstance(network.native_bfloat16(), bool)  # torch still reports it
+    monkeypatch.setattr(network, "native_bfloat16", lambda device="cpu": False)
+    line = network.precision_warning("bfloat16", "cpu")
+    assert "\n" not in line and "agent.precision=bfloat16" in line and "slower" in line
+    assert network.precision_warning("float32", "cpu") is None
+    monkeypatch.setattr(network, "native_bfloat16", lambda device="cpu": True)
+    assert network.precision_warning("bfloat16", "cpu") is None

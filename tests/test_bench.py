@@ -9,7 +9,7 @@ import pytest
 
 from lcbench import bench
 from lcbench.agents.dqn import DQNLearner
-from lcbench.agents.network import PARAMETERS
+from lcbench.agents.network import PARAMETERS, native_bfloat16
 from lcbench.config import AgentConfig
 from pipelines import bench as bench_pipeline
 
@@ -64,6 +64,7 @@ def test_every_bench_section_prints(bench_text):
         "K=5 paper learner over SB3: not measured (goal >= 2.5x)",
         "paper_bf16 learner (paper network, bfloat16 matrix products; per decision 1 gradient",
         "bfloat16 matrix products (agent.precision=bfloat16, an optional speed mode",
+        "  this CPU has bfloat16 units" if native_bfloat16() else "  this CPU has no bfloat16",
     ):
         assert expected in text, expected
     assert "nan" not in text.split("DQN training")[1]

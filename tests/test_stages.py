@@ -7,6 +7,7 @@ import logging
 import pytest
 
 from lcbench import semantics, tracking
+from lcbench.agents import network
 from lcbench.config import Config
 from lcbench.names import GIT_COMMIT_TAG
 from lcbench.stages import train_stage
@@ -79,3 +80,15 @@ def test_a_dqn_run_of_a_world_of_filter_only_options_is_the_default_worlds_run(s
     gap.method.name, gap.env.rules.enabled = "rule_dqn", True
     own = train_stage(gap, client, exp_id, tracking.run_labels(gap), progress=False)
     assert own.status == "finished" and own.run_id != first.run_id
+
+
+def test_bfloat16_training_on_a_cpu_without_its_units_says_so_once(store, monkeypatch, caplog):
+    client, exp_id = store
+    monkeypatch.setattr(network, "native_bfloat16", lambda device="cpu": False)
+    cfg = small()
+    cfg.agent.precision = "bfloat16"
+    with caplog.at_level(logging.WARNING, logger="lcbench"):
+        result = train_stage(cfg, client, exp_id, tracking.run_labels(cfg), progress=False)
+    assert result.status == "finished"
+    lines = [r.getMessage() for r in caplog.records if "bfloat16 units" in r.getMessage()]
+    assert lines == [network.precision_warning("bfloat16", "cpu")]

@@ -258,6 +258,25 @@ ALIGN = 16
 ROW_ALIGN = 2 * ALIGN
 
 
+def native_bfloat16(device: str = "cpu") -> bool:
+    """Whether `device` multiplies bfloat16 matrices in hardware (a CPU's AVX-512 BF16 or AMX
+    units, as oneDNN reports them). Without them torch emulates bfloat16, and
+    `precision=bfloat16` runs several times slower than float32 instead of faster."""
+    if torch.device(device).type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def precision_warning(precision: str, device: str = "cpu") -> str | None:
+    """The one line to print before training in `precision` on `device`, or None."""
+    if precision != "bfloat16" or native_bfloat16(device):
+        return None
+    return (
+        f"agent.precision=bfloat16 on a {device} without native bfloat16 units: torch emulates"
+        " them, so this trains several times slower than float32"
+    )
+
+
 def _up(n: int, to: int) -> int:
     return -(-n // to) * to
 

@@ -16,6 +16,7 @@ from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
 from lcbench.agents.dqn import train_dqn
+from lcbench.agents.network import precision_warning
 from lcbench.config import Config
 from lcbench.env.laps import joint_laps
 from lcbench.errors import first_line
@@ -160,6 +161,9 @@ def train_stages(
             resumes.append(checkpoint)
     if not todo:
         return results
+    slow = precision_warning(cfgs[0].agent.precision, cfgs[0].device)
+    if slow:
+        log.warning(slow)
 
     def on_checkpoint(agent: int, state: dict, new_records: list[dict]) -> None:
         run = runs[agent]
