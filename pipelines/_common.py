@@ -8,6 +8,7 @@ other points still run.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -16,7 +17,6 @@ import signal
 import sys
 import threading
 import time
-import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -37,7 +37,7 @@ from lcbench import tracking
 from lcbench.compat import failed_job_exception
 from lcbench.config import Config, validate
 from lcbench.errors import ConfigError
-from pipelines import _sweep
+from pipelines import EXIT_INTERRUPTED, _sweep, quiet_schema_warning
 from pipelines._sweep import STATUS_FILE
 
 
@@ -59,7 +59,7 @@ def quiet_dependencies() -> None:
     conf/hydra/launcher/*.yaml (complete configs named as the plugins' schemas) are validated
     against those schemas. TorchRL's own handler colours its lines (ANSI codes, into whatever
     file stdout is, e.g. a SLURM job's log): its warnings go through the job's handlers instead."""
-    warnings.filterwarnings("ignore", message="(?s).*is validated against ConfigStore schema")
+    quiet_schema_warning()
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for noisy in ("torchrl", "mlflow", "alembic"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
@@ -339,8 +339,55 @@ def interrupts_outside_config_code() -> Iterator[None]:
         raise KeyboardInterrupt
 
 
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped by Ctrl-C
 RESUME_HINT = "rerun the same command: finished runs are skipped, interrupted ones resume"
+
+
+def command(prog: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """A command's `main`: Python's own Ctrl-C handler back in place of the one that ended the
+    command quietly while it was importing (`pipelines/__init__.py`), Ctrl-C held while config
+    code runs, and a Ctrl-C that nothing inside handled ends it with one line
+    ("<prog>: interrupted") and exit status 130 instead of a traceback."""
+
+    def wrap(main: Callable[..., None]) -> Callable[..., None]:
+        @functools.wraps(main)
+        def wrapped(*args, **kwargs) -> None:
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+            try:
+                with interrupts_outside_config_code():
+                    main(*args, **kwargs)
+            except KeyboardInterrupt:
+                print(f"{prog}: interrupted", file=sys.stderr)
+                sys.exit(EXIT_INTERRUPTED)
+
+        return wrapped
+
+    return wrap
+
+
+def in_loky_worker(argv: list[str] | None = None) -> bool:
+    """Whether this process is one of a sweep's loky workers (Hydra's joblib launcher)."""
+    argv = sys.orig_argv if argv is None else argv
+    return "-m" in argv[1:] and argv[argv.index("-m", 1) + 1 :][:1] == [LOKY_WORKER]
+
+
+LOKY_WORKER = "joblib.externals.loky.backend.popen_loky_posix"
+
+
+def hold_interrupts_in_worker() -> None:
+    """In a sweep's loky worker, hold a Ctrl-C (the terminal sends it to every process of the
+    sweep) while config code runs, as `interrupts_outside_config_code` does in the command's
+    process: the worker composes its point itself (the launcher's `execute_job`), and a
+    KeyboardInterrupt that OmegaConf turns into a config error there made the point a failed
+    one ("FAILED" in its status record, with that error) instead of an interrupted one. Set
+    when the worker imports this module to unpickle its task, before it composes."""
+    if not in_loky_worker() or threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _OutsideConfigCode())
+
+
+hold_interrupts_in_worker()
 
 
 def sweep_summary(prog: str, interrupted: bool = False) -> int:

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lcbench import tracking
 from lcbench.anatomy import AnatomyConfig, check_anatomy_config, collision_anatomy, write_anatomy
-from pipelines._common import CONF_DIR, fail, precheck
+from pipelines._common import CONF_DIR, command, fail, precheck
 
 
 def typed(cfg: DictConfig) -> AnatomyConfig:
@@ -45,6 +45,7 @@ def _hydra_main(cfg: DictConfig) -> None:
     )
 
 
+@command("lcbench-anatomy")
 def main() -> None:
     precheck(sys.argv[1:], "anatomy", typed)
     _hydra_main()

@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from lcbench import tracking
 from lcbench.errors import ConfigError
 from lcbench.tracking.archive import ArchiveConfig, export_runs, import_runs
-from pipelines._common import CONF_DIR, fail, precheck
+from pipelines._common import CONF_DIR, command, fail, precheck
 
 ACTIONS = ("export", "import")
 
@@ -60,6 +60,7 @@ def _hydra_main(cfg: DictConfig) -> None:
         fail(exc)
 
 
+@command("lcbench-archive")
 def main() -> None:
     precheck(sys.argv[1:], "archive", typed)
     _hydra_main()

@@ -42,7 +42,7 @@ from lcbench import bench
 from lcbench.agents.network import native_bfloat16
 from lcbench.config import Config
 from lcbench.env import EnvConfig
-from pipelines._common import compose_config, precheck, to_config
+from pipelines._common import command, compose_config, precheck, to_config
 from pipelines.schema import BenchConfig
 
 
@@ -110,6 +110,7 @@ def learner_configs(c: BenchConfig) -> dict[str, Config]:
     return out
 
 
+@command("lcbench-bench")
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     precheck(argv, "bench_schema", OmegaConf.to_object)

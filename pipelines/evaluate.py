@@ -23,6 +23,7 @@ from pipelines._common import (
     CONF_DIR,
     BadInput,
     RunFailed,
+    command,
     open_store,
     precheck,
     run_job,
@@ -72,6 +73,7 @@ def _hydra_main(cfg: DictConfig) -> dict:
     return run_job(evaluate, cfg)
 
 
+@command("lcbench-evaluate")
 def main() -> None:
     with summarized_sweep("lcbench-evaluate"):
         precheck(sys.argv[1:], "config")

@@ -23,7 +23,7 @@ from lcbench import tracking
 from lcbench.config import check_name
 from lcbench.errors import ConfigError
 from lcbench.stages.register import register_policy
-from pipelines._common import BadInput, compose_config, fail, precheck
+from pipelines._common import BadInput, command, compose_config, fail, precheck
 from pipelines.schema import RegisterConfig
 
 RUN_ID = re.compile(r"[0-9a-f]{32}")
@@ -54,6 +54,7 @@ def run(cfg: RegisterConfig, out=print) -> None:
     out(version.description)
 
 
+@command("lcbench-register")
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] in (["-h"], ["--help"]):

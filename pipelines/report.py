@@ -14,7 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lcbench import tracking
 from lcbench.report.build import ReportConfig, build_report, check_report_config
-from pipelines._common import CONF_DIR, fail, precheck
+from pipelines._common import CONF_DIR, command, fail, precheck
 
 log = logging.getLogger("lcbench.report")
 
@@ -41,6 +41,7 @@ def _hydra_main(cfg: DictConfig) -> None:
         print(f"logged to MLflow run {result.report_run_id} at {result.data.tracking_uri}")
 
 
+@command("lcbench-report")
 def main() -> None:
     precheck(sys.argv[1:], "report", typed)
     _hydra_main()

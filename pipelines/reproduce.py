@@ -25,6 +25,7 @@ from pipelines._common import (
     EXIT_INTERRUPTED,
     RESUME_HINT,
     BadInput,
+    command,
     compose_config,
     interrupts_outside_config_code,
     precheck,
@@ -160,6 +161,7 @@ def _hydra_main(raw) -> None:
         sys.exit(1)
 
 
+@command("lcbench-reproduce")
 def main() -> None:
     try:
         with interrupts_outside_config_code():

@@ -23,6 +23,7 @@ from lcbench.tracking import run_labels
 from pipelines._common import (
     CONF_DIR,
     RunFailed,
+    command,
     open_store,
     precheck,
     run_job,
@@ -76,6 +77,7 @@ def _hydra_main(cfg: DictConfig) -> dict:
     return run_job(train_and_test, cfg)
 
 
+@command("lcbench-train")
 def main() -> None:
     with summarized_sweep("lcbench-train"):
         precheck(sys.argv[1:], "config")

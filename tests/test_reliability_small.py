@@ -1,6 +1,7 @@
 """Issue 15's small ones: names that would become paths, the report's output folder, a failed
 report's leftovers, Hydra's errors as one line, and Ctrl-C in a sweep (also while Hydra
-composes a point)."""
+composes a point, in the command's process or in a sweep's worker) and while a command is
+still importing."""
 
 from __future__ import annotations
 
@@ -14,11 +15,14 @@ import sys
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 from conftest import REPO
 from hydra.core.global_hydra import GlobalHydra
+from joblib import Parallel, delayed
 
+import pipelines
 import pipelines.report
 from lcbench import tracking
 from lcbench.errors import ConfigError
@@ -185,6 +189,34 @@ def _compose_with_ctrl_c_at(position: int):
 POINT = ["method=mobil", "env=smoke"]
 
 
+def _positions(spread: int = 110) -> range:
+    """`spread` places spread over one composition's calls into config code."""
+    counting = _ctrl_c_at_call(-1)
+    sys.settrace(counting)
+    try:
+        _common.compose_config("config", POINT, hydra=True)
+    finally:
+        sys.settrace(None)
+    return range(1, counting.calls, counting.calls // spread)
+
+
+def _outcome(position: int, held: bool) -> str:
+    """What a Ctrl-C at `position` of a composition comes out as, the composition run inside
+    `interrupts_outside_config_code` (`held`) or under the process's own handler."""
+    try:
+        if held:
+            with _common.interrupts_outside_config_code():
+                _compose_with_ctrl_c_at(position)
+                time.sleep(5)  # a held Ctrl-C comes in a moment, not at the block's end
+        else:
+            _compose_with_ctrl_c_at(position)
+    except KeyboardInterrupt:
+        return "interrupted"
+    except Exception as exc:  # what Hydra makes of it
+        return f"{type(exc).__name__}: {exc}"
+    return "not interrupted"
+
+
 @pytest.mark.slow
 def test_a_ctrl_c_anywhere_in_a_composition_is_a_keyboard_interrupt_and_breaks_nothing():
     """The CI run of 2026-12-22 caught a Ctrl-C that landed while Hydra composed a sweep's
@@ -193,34 +225,107 @@ def test_a_ctrl_c_anywhere_in_a_composition_is_a_keyboard_interrupt_and_breaks_n
     KeyboardInterrupt raised in ~3% of them, in two phases that build nodes under
     `flag_override`, ~2,300 and ~1,750 calls long, so this stride lands in both."""
     reference = _common.compose_config("config", POINT)
-    counting = _ctrl_c_at_call(-1)
-    sys.settrace(counting)
-    try:
-        _common.compose_config("config", POINT, hydra=True)
-    finally:
-        sys.settrace(None)
-    positions = range(1, counting.calls, counting.calls // 110)
-
-    def outcome(position: int, held: bool) -> str:
-        try:
-            if held:
-                with _common.interrupts_outside_config_code():
-                    _compose_with_ctrl_c_at(position)
-                    time.sleep(5)  # a held Ctrl-C comes in a moment, not at the block's end
-            else:
-                _compose_with_ctrl_c_at(position)
-        except KeyboardInterrupt:
-            return "interrupted"
-        except Exception as exc:  # what Hydra makes of it
-            return f"{type(exc).__name__}: {exc}"
-        return "not interrupted"
-
-    unheld = next((p for p in positions if outcome(p, held=False) != "interrupted"), None)
+    positions = _positions()
+    unheld = next((p for p in positions if _outcome(p, held=False) != "interrupted"), None)
     assert unheld is not None, "Hydra no longer spoils a Ctrl-C: the hold may go"
     for position in positions:
-        assert outcome(position, held=True) == "interrupted", position
+        assert _outcome(position, held=True) == "interrupted", position
     assert _common.compose_config("config", POINT) == reference
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def _in_a_worker(position: int) -> tuple[str, str]:
+    """Run in a sweep's loky worker (which imported this module, and with it pipelines._common,
+    to unpickle the call, as it imports the train command to unpickle its task): its Ctrl-C
+    handler, and what a Ctrl-C at `position` of a composition under that handler came out as."""
+    handler = type(signal.getsignal(signal.SIGINT)).__name__
+    try:
+        _compose_with_ctrl_c_at(position)
+        time.sleep(5)  # a held Ctrl-C comes in a moment
+    except KeyboardInterrupt:
+        return handler, "interrupted"
+    except Exception as exc:
+        return handler, f"{type(exc).__name__}: {exc}"
+    return handler, "not interrupted"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_ctrl_c_while_a_sweeps_worker_composes_its_point_is_an_interrupt():
+    """A sweep's worker composes its own point (the joblib launcher's `execute_job`); a Ctrl-C
+    that OmegaConf spoiled there made the point a FAILED one with a config error. At a place
+    where it is spoiled in this process, a loky worker holds it and gets the KeyboardInterrupt."""
+    spoiled = next(p for p in _positions() if _outcome(p, held=False) != "interrupted")
+    with Parallel(n_jobs=2, backend="loky") as parallel:  # n_jobs=1 would run it here
+        handler, outcome = parallel([delayed(_in_a_worker)(spoiled)])[0]
+    assert handler == "_OutsideConfigCode"
+    assert outcome == "interrupted"
+
+
+def test_only_a_sweeps_loky_worker_holds_ctrl_c_from_the_start():
+    worker = ["/venv/bin/python", "-m", _common.LOKY_WORKER, "--process-name", "LokyProcess-1"]
+    assert _common.in_loky_worker(worker)
+    assert not _common.in_loky_worker(["python", "-m", "pipelines.train", "--multirun"])
+    assert not _common.in_loky_worker(["python", "-m", "pytest", "-q"])
+    # here, in pytest: Python's own
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_the_command_a_process_was_started_as():
+    assert pipelines.command_name(["python", "-m", "pipelines.train", "seed=1"]) == "lcbench-train"
+    assert pipelines.command_name(["py", "-X", "dev", "-m", "pipelines.report"]) == "lcbench-report"
+    assert pipelines.command_name(["python", "/venv/bin/lcbench-reproduce", "jobs=2"]) == (
+        "lcbench-reproduce"
+    )
+    for other in (
+        ["python", "-m", "pytest", "-m", "pipelines.train"],
+        ["python", "-m", "pipelines"],
+        ["python", "-m", _common.LOKY_WORKER],
+        ["python", "-c", "import pipelines"],
+        ["python"],
+    ):
+        assert pipelines.command_name(other) is None, other
+
+
+def _importing_torch(proc) -> bool:
+    """Whether the process has loaded torch's library: it is in its imports, seconds before
+    the command's `main` can start."""
+    try:
+        return "libtorch_cpu" in Path(f"/proc/{proc.pid}/maps").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def test_ctrl_c_while_a_command_imports_is_one_line_and_130(tmp_path, spawn):
+    procs = []
+
+    def spawned(*args, **kwargs):
+        procs.append(spawn(*args, **kwargs))
+        return procs[-1]
+
+    args = ["pipelines.train", f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}", "env=smoke"]
+    stdout, stderr = _ctrl_c_when(
+        spawned, args, lambda: procs and _importing_torch(procs[0]), {}, 0.02
+    )
+    assert stderr == "lcbench-train: interrupted\n" and stdout == ""
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_a_command_interrupted_after_its_imports_says_so_in_one_line(capsys):
+    @_common.command("lcbench-example")
+    def main() -> None:
+        assert signal.getsignal(signal.SIGINT) is not signal.default_int_handler  # the hold's
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, lambda *_: None)  # as pipelines/__init__ leaves it
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            main()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert exit_.value.code == 130
+    assert capsys.readouterr().err == "lcbench-example: interrupted\n"
 
 
 def test_a_ctrl_c_still_held_when_the_block_ends_is_raised_there(monkeypatch):
@@ -263,8 +368,10 @@ def test_ctrl_c_in_a_parallel_sweep_leaves_no_run_running(tmp_path, spawn):
         f"tracking.uri=sqlite:///{db}",
         f"hydra.sweep.dir={tmp_path / 'sweep'}",
     ]
-    _ctrl_c_when(spawn, args, lambda: _running_point_runs(db) >= 2)  # both workers drive one
-    assert _running_point_runs(db) == 0
+    stdout, stderr = _ctrl_c_when(spawn, args, lambda: _running_point_runs(db) >= 2)
+    assert _running_point_runs(db) == 0  # (both workers drove one when it was pressed)
+    # neither the workers' compositions nor the resource tracker at the end printed a warning
+    assert "Warning" not in stdout + stderr, stderr[-3000:]
     client = tracking.connect(f"sqlite:///{db}")
     experiments = [e.experiment_id for e in client.search_experiments()]
     assert "KILLED" in {r.info.status for r in client.search_runs(experiments)}
