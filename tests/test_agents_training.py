@@ -83,8 +83,19 @@ def test_same_config_and_seed_give_identical_episodes_and_resume_matches():
     _, (again,), _, _ = _train([cfg])
     assert again == records
     # resume from the checkpoint after episode 1: episode 2 comes out exactly the same
-    _, (resumed,), _, _ = _train([cfg], resumes=[checkpoints[0][0]])
+    _, (resumed,), later, (resumed_timing,) = _train([cfg], resumes=[checkpoints[0][0]])
     assert resumed == records
+    # each checkpoint holds its segment's cost so far, for a resume to log if this call dies
+    for n, checkpoint in enumerate(checkpoints[0], start=1):
+        segment = checkpoint["segment"]
+        assert segment["first_episode"] == 0
+        assert segment["perf"]["decisions"] == sum(r["decisions"] for r in records[:n])
+        assert 0 < segment["perf"]["seconds"] <= timing["seconds"]
+    assert checkpoints[0][-1]["segment"]["perf"]["updates"] == timing["updates"]
+    last = later[0][-1]
+    assert last["segment"]["first_episode"] == 1
+    assert last["segment"]["perf"]["decisions"] == records[1]["decisions"] + records[2]["decisions"]
+    assert resumed_timing["decisions"] == last["segment"]["perf"]["decisions"]
 
 
 def test_a_seed_trained_beside_others_gives_what_it_gives_alone():

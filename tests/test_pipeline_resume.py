@@ -106,3 +106,18 @@ def test_killed_run_resumes_to_the_uninterrupted_history(tmp_path):
     resumed_id, status, history = _history(killed)
     assert (resumed_id, status) == (run_id, "FINISHED")
     assert history == expected  # nothing missing, nothing duplicated, same values
+    # its cost: one perf/* per segment (the killed ones up to their last checkpoint, logged by
+    # the segment after them), whose decisions add up to the run's, as the straight run's one
+    decisions = sum(v for _, v in expected["train/decisions"])
+    assert _segments(straight, "perf/decisions") == {0: decisions}
+    segments = _segments(killed, "perf/decisions")
+    assert len(segments) >= 2 and min(segments) == 0
+    assert sum(segments.values()) == decisions
+    assert all(v > 0 for v in _segments(killed, "perf/seconds").values())
+
+
+def _segments(store: Path, key: str) -> dict[int, float]:
+    """The run's `key` by step (the first episode of each training segment)."""
+    client = MlflowClient(tracking_uri=f"sqlite:///{store / 'mlflow.db'}")
+    run_id, _, _ = _history(store)
+    return {m.step: m.value for m in client.get_metric_history(run_id, key)}

@@ -303,6 +303,17 @@ def train_dqn(
     episodes = base.train.episodes
     watch = watch if watch is not None else Stopwatch()
     before = [(learner.decisions[a], learner.updates[a]) for a in range(k_agents)]
+    first = list(episode)  # each agent's first episode in this call (its training segment)
+
+    def segment(a: int) -> dict:
+        """Agent a's segment so far, for its checkpoint: a later call resumed from that
+        checkpoint logs it, since this call may not live to (`train_stages`)."""
+        done = learner.decisions[a] - before[a][0], learner.updates[a] - before[a][1]
+        return {
+            "first_episode": first[a],
+            "perf": timing_summary(watch.so_far(), *done, k_agents),
+        }
+
     with watch("total"):
         active = [e < episodes for e in episode]
         with watch("simulation"):
@@ -365,9 +376,8 @@ def train_dqn(
                         _stop(a, active, on_done, learner, episode[a], float("nan"))
                         continue
                     with watch("checkpoint"):
-                        on_checkpoint(
-                            a, make_checkpoint(learner, a, records[a], episode[a]), pending[a]
-                        )
+                        checkpoint = make_checkpoint(learner, a, records[a], episode[a], segment(a))
+                        on_checkpoint(a, checkpoint, pending[a])
                     pending[a] = []
                 if episode[a] == episodes:
                     active[a] = False
@@ -430,12 +440,18 @@ def _show(bar: tqdm, records: list[list[dict]], episode: list[int]) -> None:
         )
 
 
-def make_checkpoint(learner: DQNLearner, agent: int, records: list[dict], episode: int) -> dict:
-    """Everything agent's resumed run depends on, loadable with `torch.load(weights_only=True)`."""
-    return {
+def make_checkpoint(
+    learner: DQNLearner, agent: int, records: list[dict], episode: int, segment: dict | None = None
+) -> dict:
+    """Everything agent's resumed run depends on, loadable with `torch.load(weights_only=True)`;
+    `segment` (first episode and cost so far of the training call that made it) if given."""
+    checkpoint = {
         "format": CHECKPOINT_FORMAT,
         "episode": episode,
         "agent": learner.state_dict(agent),
         "records": [dict(r) for r in records],
         "q_network": learner.q_network(agent),
     }
+    if segment is not None:
+        checkpoint["segment"] = segment
+    return checkpoint

@@ -164,11 +164,18 @@ def train_stages(
     slow = precision_warning(cfgs[0].agent.precision, cfgs[0].device)
     if slow:
         log.warning(slow)
+    for run, checkpoint in zip(runs, resumes, strict=True):
+        if checkpoint is not None and "segment" in checkpoint:  # the cost of the segment that
+            segment = checkpoint["segment"]  # made it, which stopped before it could log it
+            _log_segment(run, segment["perf"], segment["first_episode"])
+    trackers = [run.seconds for run in runs]
 
     def on_checkpoint(agent: int, state: dict, new_records: list[dict]) -> None:
         run = runs[agent]
         # episodes logged before (a resume from an older slot re-runs them) are not logged again
         new_records = [r for r in new_records if r["episode"] not in run.logged]
+        if "segment" in state:
+            _with_tracking(state["segment"]["perf"], run, trackers[agent])
         try:
             run.check_lease()  # taken over by another process: stop without writing
             run.save_checkpoint(state, state["q_network"])
@@ -192,7 +199,6 @@ def train_stages(
         log.error("train run %s: %s", runs[agent].run_id, error)
         runs[agent].finish("FAILED")
 
-    trackers = [run.seconds for run in runs]
     try:
         learner, records, timings = train_dqn(
             [cfgs[i] for i in todo], on_checkpoint, resumes, progress=progress, on_done=on_done
@@ -206,18 +212,31 @@ def train_stages(
         if agent in failures:
             results[i] = StageResult(run.run_id, "failed", records[agent])
             continue
-        timing = timings[agent]
-        # the store's share of the checkpoint time (the rest is building and torch.save)
-        timing["tracking_seconds_in_checkpoints"] = run.seconds - trackers[agent]
-        timing["tracking_seconds"] = run.seconds
-        timing["share_tracking"] = run.seconds / timing["seconds"] if timing["seconds"] else 0.0
-        if timing.get("decisions"):  # throughput of this segment (step = its first episode)
-            first = resumes[agent]["episode"] if resumes[agent] else 0
-            run.log_summary({f"{PERF_PREFIX}{k}": v for k, v in timing.items()}, step=first)
+        timing = _with_tracking(timings[agent], run, trackers[agent])
+        _log_segment(run, timing, resumes[agent]["episode"] if resumes[agent] else 0)
         _log_policy(run, learner.q_network(agent), cfgs[i].train.episodes - 1)
         run.finish()
         results[i] = StageResult(run.run_id, "finished", records[agent], timing=timing)
     return results
+
+
+def _with_tracking(timing: dict, run: tracking.Run, tracker_start: float) -> dict:
+    """`timing` (a segment's, `timing_summary`) with the store's part of it: all of the run's
+    store calls this segment, and those since training began (in checkpoints: the rest of
+    the checkpoint time is building them and torch.save)."""
+    timing["tracking_seconds_in_checkpoints"] = run.seconds - tracker_start
+    timing["tracking_seconds"] = run.seconds
+    timing["share_tracking"] = run.seconds / timing["seconds"] if timing["seconds"] else 0.0
+    return timing
+
+
+def _log_segment(run: tracking.Run, timing: dict, first_episode: int) -> None:
+    """A training segment's cost as `perf/*` at the step of its first episode: a run killed
+    and resumed has one per segment, which the report sums. Logged by the segment itself when
+    it ends, else (killed) by the next from its checkpoint, up to that checkpoint: the time
+    after it was lost and trained again."""
+    if timing.get("decisions"):
+        run.log_summary({f"{PERF_PREFIX}{k}": v for k, v in timing.items()}, step=first_episode)
 
 
 def train_stage(
