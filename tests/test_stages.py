@@ -11,6 +11,7 @@ from lcbench.agents import network
 from lcbench.config import Config
 from lcbench.names import GIT_COMMIT_TAG
 from lcbench.stages import train_stage
+from lcbench.stages.train import train_stages
 
 
 @pytest.fixture
@@ -90,5 +91,21 @@ def test_bfloat16_training_on_a_cpu_without_its_units_says_so_once(store, monkey
     with caplog.at_level(logging.WARNING, logger="lcbench"):
         result = train_stage(cfg, client, exp_id, tracking.run_labels(cfg), progress=False)
     assert result.status == "finished"
+    lines = [r.getMessage() for r in caplog.records if "bfloat16 units" in r.getMessage()]
+    assert lines == [network.precision_warning("bfloat16", "cpu")]
+
+
+def test_sumo_seeds_trained_one_after_another_say_it_once(store, monkeypatch, caplog):
+    client, exp_id = store
+    monkeypatch.setattr(network, "native_bfloat16", lambda device="cpu": False)
+    cfgs = []
+    for seed in (0, 1):
+        cfg = small()
+        cfg.env.traffic_core, cfg.agent.precision, cfg.seed = "sumo", "bfloat16", seed
+        cfgs.append(cfg)
+    labels = [tracking.run_labels(c) for c in cfgs]
+    with caplog.at_level(logging.WARNING, logger="lcbench"):
+        results = train_stages(cfgs, client, exp_id, labels, progress=False)
+    assert [r.status for r in results] == ["finished", "finished"]
     lines = [r.getMessage() for r in caplog.records if "bfloat16 units" in r.getMessage()]
     assert lines == [network.precision_warning("bfloat16", "cpu")]

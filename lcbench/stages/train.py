@@ -139,15 +139,20 @@ def train_stages(
     experiment_id: str,
     labels: list[dict],
     progress: bool = True,
+    warn: bool = True,
 ) -> list[StageResult]:
-    """Train the seeds of one config (`cfgs` differ in `seed` only), each as its own run."""
+    """Train the seeds of one config (`cfgs` differ in `seed` only), each as its own run.
+    `warn`: say it before training if the precision will be slow here (once per call)."""
     if cfgs[0].method.name not in LEARNING_METHODS:
         return [StageResult(None, "not_applicable") for _ in cfgs]
     if len(cfgs) > 1 and not joint_laps(cfgs[0].env):  # SUMO: one lap at a time, seed by seed
-        return [
-            train_stages([cfg], client, experiment_id, [label], progress)[0]
-            for cfg, label in zip(cfgs, labels, strict=True)
-        ]
+        results: list[StageResult] = []
+        for cfg, label in zip(cfgs, labels, strict=True):
+            trained = any(r.status in ("finished", "failed") for r in results)  # and warned
+            results += train_stages(
+                [cfg], client, experiment_id, [label], progress, warn and not trained
+            )
+        return results
     configure_process(cfgs[0].threads)
     results: list[StageResult | None] = [None] * len(cfgs)
     todo, runs, resumes = [], [], []
@@ -162,7 +167,7 @@ def train_stages(
     if not todo:
         return results
     slow = precision_warning(cfgs[0].agent.precision, cfgs[0].device)
-    if slow:
+    if slow and warn:
         log.warning(slow)
     for run, checkpoint in zip(runs, resumes, strict=True):
         if checkpoint is not None and "segment" in checkpoint:  # the cost of the segment that
