@@ -6,11 +6,14 @@ for): pytest-timeout marks and subprocess timeouts only guard against a hang."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
+import socket
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -196,3 +199,45 @@ def test_a_lost_server_is_not_mistaken_for_a_run_without_checkpoint(monkeypatch)
         run.load_checkpoint()
     with pytest.raises(tracking.TrackingLost, match=rf"stopped answering \({url}: "):
         run.log_summary({"x": 1.0})
+
+
+@contextlib.contextmanager
+def _server_dying_mid_response(body_bytes: int):
+    """A server on 127.0.0.1 that answers every request with a 200 whose body it cuts off
+    after `body_bytes` bytes, as a tracking server killed while it sends a response does
+    (CI, 2026-12-24: the run's message then lacked "stopped answering")."""
+    listener = socket.create_server(("127.0.0.1", 0))
+    stop = threading.Event()
+
+    def serve() -> None:
+        while not stop.is_set():
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                return
+            with conn:
+                conn.recv(65536)
+                header = b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+                conn.sendall(header + b"Content-Length: 100\r\n\r\n" + b'{"run": {}}'[:body_bytes])
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{listener.getsockname()[1]}"
+    finally:
+        stop.set()
+        listener.close()
+        thread.join(timeout=10)
+
+
+@pytest.mark.timeout(120)  # a hang guard
+@pytest.mark.parametrize("body_bytes", [0, 6])
+def test_a_server_that_dies_mid_response_is_a_lost_server(monkeypatch, body_bytes):
+    for key, value in SHORT_HTTP_RETRIES.items():
+        monkeypatch.setenv(key, value)
+    with _server_dying_mid_response(body_bytes) as url:
+        run = tracking.Run(MlflowClient(tracking_uri=url), "0" * 32)
+        with pytest.raises(tracking.TrackingLost, match=rf"stopped answering \({url}: "):
+            run.log_summary({"x": 1.0})
+        with pytest.raises(tracking.TrackingLost, match=rf"stopped answering \({url}: "):
+            run.load_checkpoint()

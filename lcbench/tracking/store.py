@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import http.client
 import logging
 import os
 import random
@@ -27,6 +28,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
+import requests
+import urllib3
 from mlflow.entities import ViewType
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
@@ -56,14 +59,26 @@ class StoreRefused(TrackingError):
         self.original = original
 
 
-# What requests/urllib3 say, somewhere in MLflow's message, when a server cannot be reached.
+# What requests/urllib3 say, somewhere in MLflow's message, when a server cannot be reached
+# ("Connection broken": it died while sending a response, IncompleteRead).
 UNREACHABLE = (
     "Connection refused",
     "Connection reset",
     "Connection aborted",
+    "Connection broken",
     "RemoteDisconnected",
     "timed out",
     "Max retries exceeded",
+)
+# The same by type, for a wording not above: the connection failed or broke off mid-response.
+UNREACHABLE_TYPES = (
+    ConnectionError,
+    TimeoutError,
+    http.client.HTTPException,
+    requests.exceptions.ConnectionError,
+    requests.exceptions.ChunkedEncodingError,
+    requests.exceptions.Timeout,
+    urllib3.exceptions.ProtocolError,
 )
 LOCKED = ("database is locked", "database is busy")
 # What SQLite, the file system or a server say when a write can never succeed: the reason told.
@@ -101,10 +116,14 @@ def _chain(exc: BaseException) -> list[BaseException]:
 
 def unreachable_reason(exc: BaseException) -> str | None:
     """A short reason if `exc` says the tracking server could not be reached, else None."""
-    text = " ".join(str(e) for e in _chain(exc))
+    chain = _chain(exc)
+    text = " ".join(str(e) for e in chain)
     reason = next((needle for needle in UNREACHABLE if needle in text), None)
     if reason is None:
-        return None
+        broken = [e for e in chain if isinstance(e, UNREACHABLE_TYPES)]
+        if not broken:
+            return None
+        reason = type(broken[-1]).__name__
     server = re.search(r"https?://[^/\s]+", text)
     return f"{server.group(0)}: {reason}" if server else reason
 
