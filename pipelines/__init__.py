@@ -60,9 +60,8 @@ def _interrupted_while_starting(name: str):
 
 def _set_up() -> None:
     quiet_schema_warning()
-    if LEAKED_SEMAPHORES not in sys.warnoptions:
+    if LEAKED_SEMAPHORES not in sys.warnoptions:  # read when the tracker process starts
         sys.warnoptions.append(LEAKED_SEMAPHORES)
-        warnings.filterwarnings("ignore", message="resource_tracker", category=UserWarning)
     name = command_name()
     if name is not None and threading.current_thread() is threading.main_thread():
         if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
