@@ -29,15 +29,25 @@ SCHEMA_WARNING = "(?s).*is validated against ConfigStore schema"
 LEAKED_SEMAPHORES = "ignore:resource_tracker:UserWarning"
 
 
+def main_module(argv: list[str] | None = None) -> str | None:
+    """The module this interpreter runs as `python -m <module>`, from its original command
+    line (`sys.orig_argv`), or None when it was started otherwise."""
+    argv = sys.orig_argv if argv is None else argv
+    if "-m" not in argv[1:]:
+        return None
+    module = argv[argv.index("-m", 1) + 1 :][:1]
+    return module[0] if module else None
+
+
 def command_name(argv: list[str] | None = None) -> str | None:
     """The lcbench command this interpreter was started as (`lcbench-train` for `python -m
     pipelines.train ...` or the `lcbench-train` script), from its original command line, or
     None (a test, a sweep's worker, an import from another program)."""
     argv = sys.orig_argv if argv is None else argv
     if "-m" in argv[1:]:
-        module = argv[argv.index("-m", 1) + 1 :][:1]
-        if module and module[0].startswith("pipelines.") and module[0].count(".") == 1:
-            return "lcbench-" + module[0].split(".")[1]
+        module = main_module(argv) or ""
+        if module.startswith("pipelines.") and module.count(".") == 1:
+            return "lcbench-" + module.split(".")[1]
         return None
     script = Path(argv[1]).name if len(argv) > 1 else ""
     return script if script.startswith("lcbench-") else None

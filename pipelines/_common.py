@@ -37,7 +37,7 @@ from lcbench import tracking
 from lcbench.compat import failed_job_exception
 from lcbench.config import Config, validate
 from lcbench.errors import ConfigError
-from pipelines import EXIT_INTERRUPTED, _sweep, quiet_schema_warning
+from pipelines import EXIT_INTERRUPTED, _sweep, main_module, quiet_schema_warning
 from pipelines._sweep import STATUS_FILE
 
 
@@ -367,8 +367,7 @@ def command(prog: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
 
 def in_loky_worker(argv: list[str] | None = None) -> bool:
     """Whether this process is one of a sweep's loky workers (Hydra's joblib launcher)."""
-    argv = sys.orig_argv if argv is None else argv
-    return "-m" in argv[1:] and argv[argv.index("-m", 1) + 1 :][:1] == [LOKY_WORKER]
+    return main_module(argv) == LOKY_WORKER
 
 
 LOKY_WORKER = "joblib.externals.loky.backend.popen_loky_posix"
