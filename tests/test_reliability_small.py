@@ -5,6 +5,7 @@ still importing."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -200,16 +201,16 @@ def _positions(spread: int = 110) -> range:
     return range(1, counting.calls, counting.calls // spread)
 
 
-def _outcome(position: int, held: bool) -> str:
+def _outcome(position: int, held: bool, wait: bool = False) -> str:
     """What a Ctrl-C at `position` of a composition comes out as, the composition run inside
-    `interrupts_outside_config_code` (`held`) or under the process's own handler."""
+    `interrupts_outside_config_code` (`held`) or under the process's own handler, waiting a
+    moment after it where a held Ctrl-C may come (`held`, or `wait`: a handler that holds)."""
+    hold = _common.interrupts_outside_config_code() if held else contextlib.nullcontext()
     try:
-        if held:
-            with _common.interrupts_outside_config_code():
-                _compose_with_ctrl_c_at(position)
-                time.sleep(5)  # a held Ctrl-C comes in a moment, not at the block's end
-        else:
+        with hold:
             _compose_with_ctrl_c_at(position)
+            if held or wait:
+                time.sleep(5)  # a held Ctrl-C comes in a moment, not at the block's end
     except KeyboardInterrupt:
         return "interrupted"
     except Exception as exc:  # what Hydra makes of it
@@ -239,14 +240,7 @@ def _in_a_worker(position: int) -> tuple[str, str]:
     to unpickle the call, as it imports the train command to unpickle its task): its Ctrl-C
     handler, and what a Ctrl-C at `position` of a composition under that handler came out as."""
     handler = type(signal.getsignal(signal.SIGINT)).__name__
-    try:
-        _compose_with_ctrl_c_at(position)
-        time.sleep(5)  # a held Ctrl-C comes in a moment
-    except KeyboardInterrupt:
-        return handler, "interrupted"
-    except Exception as exc:
-        return handler, f"{type(exc).__name__}: {exc}"
-    return handler, "not interrupted"
+    return handler, _outcome(position, held=False, wait=True)
 
 
 @pytest.mark.slow
