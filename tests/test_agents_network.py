@@ -188,3 +188,24 @@ def test_actor_is_greedy_over_q_values():
     td = actor(TensorDict(grid=torch.rand(4, 45, 3), ego=torch.rand(4, 3), batch_size=[4]))
     assert torch.equal(td["action"], td["action_value"].argmax(-1))
     assert td["action"].dtype == torch.int64
+
+
+@pytest.mark.parametrize("network", ["paper", "keras_as_run"])
+@pytest.mark.parametrize("batch", [1, 16])
+def test_an_agents_gradients_do_not_depend_on_k_on_dense_inputs(network, batch):
+    """Real grids are mostly zeros, which hides rounding: on dense inputs one batched product
+    over K agents for the Keras head.0's input gradient (one row each) rounded differently
+    from K = 1 on an AMD EPYC, so the code learner's seed depended on K."""
+    nets = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        nets.append(LaneChangeQNet(network))
+    g = torch.Generator().manual_seed(0)
+    grid, ego = torch.rand(3, batch, 45, 3, generator=g), torch.rand(3, batch, 3, generator=g)
+    together, alone = StackedQNet.from_nets(nets), StackedQNet.from_nets(nets[1:2])
+    q_together, q_alone = together(grid, ego), alone(grid[1:2], ego[1:2])
+    assert torch.equal(q_together[1], q_alone[0])
+    grads_together = torch.autograd.grad(q_together.square().sum(), list(together.params.values()))
+    grads_alone = torch.autograd.grad(q_alone.square().sum(), list(alone.params.values()))
+    for name, a, b in zip(together.params, grads_together, grads_alone, strict=True):
+        assert torch.equal(a[1], b[0]), name

@@ -9,6 +9,12 @@ one-row linear layer and its weight gradient written into the flat gradient buff
 (`_RowLinear`), the flat gradient, Adam's sqrt of a raised second moment, Adam piece by piece,
 and whole learners of both networks with both update shapes: losses, actions, weights, target
 weights, Adam's moments and step counts.
+
+One thing is not as it was: the one-row layer's input gradient. The code before took it in one
+batched product over the K agents, which for the Keras network's head.0 (and misaligned
+weights) rounded differently from K = 1, so a seed of the published code's learner depended on
+K. Each agent now takes its own K = 1 product; that is what it is compared with (K = 1 of that
+learner, the only one any committed run used, is unchanged).
 """
 
 from __future__ import annotations
@@ -131,8 +137,7 @@ def run_learner(cfg: AgentConfig, k: int, rounds: int) -> dict:
 @pytest.mark.parametrize(
     ("network_name", "steps", "k", "rounds"),
     [
-        ("keras_as_run", 16, 1, 5),  # the published code's learner
-        ("keras_as_run", 16, 2, 4),
+        ("keras_as_run", 16, 1, 5),  # the published code's learner (K > 1: see below)
         ("keras_as_run", 1, 2, 8),
         ("paper", 16, 3, 8),
         ("paper", 1, 1, 40),  # the paper learner
@@ -182,7 +187,17 @@ def test_the_one_row_layer_is_autograds_baddbmm_bit_for_bit(k, features, out, in
             got = network._linear(x, weight, bias, view)
         assert_bitwise(got, expected)
         grads = torch.autograd.grad(got, (x, weight, bias), upstream)
-        plain = torch.autograd.grad(expected, (x, weight, bias), upstream)
+        plain = list(torch.autograd.grad(expected, (x, weight, bias), upstream))
+        plain[0] = torch.cat(  # the input's gradient: each agent's as alone
+            [
+                torch.autograd.grad(
+                    reference_linear(x[a : a + 1], weight[a : a + 1], bias[a : a + 1]),
+                    x,
+                    upstream[a : a + 1],
+                )[0][a : a + 1]
+                for a in range(k)
+            ]
+        )
         for i, (a, b) in enumerate(zip(grads, plain, strict=True)):
             if into and i == 1:
                 # Into a strided buffer MKL keeps a product's -0 where it wrote +0 before

@@ -177,7 +177,11 @@ class _RowLinear(torch.autograd.Function):
     head.0); here it is g^T x, (K, out, in), written straight into `into` where given (no copy
     at all). With one row each element is one product x_i g_o either way, and MKL's two
     orientations give the same bits (zeros' signs included; tested against autograd bitwise,
-    into a buffer and not, in tests/test_agents_update_bits.py)."""
+    into a buffer and not, in tests/test_agents_update_bits.py).
+
+    The input's gradient g W is one (1, out) x (out, in) product per agent, as a K = 1 call:
+    one batched call over K agents rounded differently from K = 1 at the Keras network's
+    head.0 (256 x 7,506, on an AMD EPYC), so a seed's run depended on K."""
 
     @staticmethod
     def forward(ctx, x, weight, bias, into):
@@ -188,7 +192,9 @@ class _RowLinear(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         x, weight = ctx.saved_tensors
-        grad_x = grad.bmm(weight) if ctx.needs_input_grad[0] else None
+        grad_x = None
+        if ctx.needs_input_grad[0]:  # each agent's own one-row product: as alone (K = 1)
+            grad_x = torch.cat([grad[a : a + 1].bmm(weight[a : a + 1]) for a in range(len(grad))])
         grad_weight = None
         if ctx.needs_input_grad[1]:
             grad_weight = torch.bmm(grad.transpose(1, 2), x, out=ctx.into)
