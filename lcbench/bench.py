@@ -445,7 +445,7 @@ class BatchedThroughput:
     """One measured `train_dqn` call: K agents, each `decisions / agents` decisions after a
     warm-up lap, every one of them with its round of updates; CPU seconds by part."""
 
-    learner: str  # paper, code or BF16_LEARNER
+    learner: str  # paper, code, BF16_LEARNER or one of FUSED_LEARNERS
     network: str
     agents: int
     decisions: int  # over all agents
@@ -460,6 +460,7 @@ class BatchedThroughput:
     peak_rss_bytes: int  # this process's peak so far
     gemm_gflops: float = float("nan")  # this core's best matrix-product rate, right after
     precision: str = "float32"  # agent.precision
+    kernels: str = "reference"  # agent.kernels
 
     @property
     def decisions_per_cpu_s(self) -> float:
@@ -589,6 +590,7 @@ def batched_training(
         peak_rss_bytes=peak,
         gemm_gflops=gflops,
         precision=base.agent.precision,
+        kernels=base.agent.kernels,
     )
 
 
@@ -613,6 +615,7 @@ def format_batched(results: list[BatchedThroughput]) -> list[str]:
         flop = PASSES_PER_UPDATE * forward_flop(first.batch_size, first.network)
         steps, size = first.updates_per_decision, first.batch_size // first.updates_per_decision
         products = "" if first.precision == "float32" else f", {first.precision} matrix products"
+        products += "" if first.kernels == "reference" else f", {first.kernels} kernels"
         lines.append(
             f"{name} learner ({first.network} network{products}; per decision {steps} gradient"
             f" step{'s' * (steps > 1)} of {size} transition{'s' * (size > 1)} from one"
@@ -838,28 +841,40 @@ GOALS = (
 )
 
 
-# The batched section's name for the paper learner with agent.precision=bfloat16
+# The batched sections' names for the speed modes, each beside the learner it modifies: the
+# paper learner with agent.precision=bfloat16, and both learners with agent.kernels=fused
 BF16_LEARNER = "paper_bf16"
+FUSED_LEARNERS = {"paper_fused": "paper", "code_fused": "code"}
+
+
+def _beside(
+    results: list[BatchedThroughput], mode: str, base: str, label: str, sb3: float | None = None
+) -> list[str]:
+    """One line per K at which both `mode` and its `base` learner (called `label`) were
+    measured, with the ratio to SB3's rate `sb3` if given."""
+    rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}
+    lines = []
+    for (learner, k), rate in rates.items():
+        if learner != mode or (base, k) not in rates:
+            continue
+        lines.append(
+            f"  K={k}: {rate:.1f} agent-decisions per CPU-second, {rate / rates[base, k]:.2f}x"
+            f" {label} at K={k}"
+            + (
+                f", {rate / rates[base, 1]:.2f}x {label} at K=1"
+                if (base, 1) in rates and k != 1
+                else ""
+            )
+            + (f", {rate / sb3:.2f}x SB3" if sb3 else "")
+        )
+    return lines
 
 
 def format_precision(results: list[BatchedThroughput], native: bool) -> list[str]:
     """The bfloat16 mode beside float32 at each K both were measured at: reported apart, since
     no goal counts it (the issue's goals are float32's). `native`: whether this CPU has
     bfloat16 units (`network.native_bfloat16`), without which the mode is slower, not faster."""
-    rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}
-    lines = []
-    for (learner, k), rate in rates.items():
-        if learner != BF16_LEARNER or ("paper", k) not in rates:
-            continue
-        lines.append(
-            f"  K={k}: {rate:.1f} agent-decisions per CPU-second, {rate / rates['paper', k]:.2f}x"
-            f" float32 at K={k}"
-            + (
-                f", {rate / rates['paper', 1]:.2f}x float32 at K=1"
-                if ("paper", 1) in rates and k != 1
-                else ""
-            )
-        )
+    lines = _beside(results, BF16_LEARNER, "paper", "float32")
     if not lines:
         return []
     return [
@@ -871,6 +886,25 @@ def format_precision(results: list[BatchedThroughput], native: bool) -> list[str
             if native
             else "has no bfloat16 units: torch emulates them, so the mode is slower here"
         ),
+        *lines,
+    ]
+
+
+def format_kernels(results: list[BatchedThroughput], peer: PeerThroughput | None) -> list[str]:
+    """agent.kernels=fused beside the reference kernels of the same learner at each K (and
+    beside SB3 where it was measured): float32, but other rounding than every committed run,
+    so reported apart from the goals' lines, which are the reference's."""
+    sb3 = peer.decisions_per_cpu_s if peer is not None else None
+    lines = []
+    for mode, base in FUSED_LEARNERS.items():
+        found = _beside(results, mode, base, "reference", sb3 if base == "paper" else None)
+        if found:
+            lines += [f"  {mode} ({base} learner):", *(f"  {line}" for line in found)]
+    if not lines:
+        return []
+    return [
+        "Fused kernels (agent.kernels=fused: the paper network's conv2 as shifted row products,"
+        " torch's fused Adam; float32, other rounding, never the reference's):",
         *lines,
     ]
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from lcbench.checks import check_fields, choice, fail, number
 from lcbench.env.config import TRAFFIC_CORES, EnvConfig, check_env_config
 from lcbench.errors import ConfigError
-from lcbench.names import METHODS, NETWORKS, PRECISIONS
+from lcbench.names import KERNELS, METHODS, NETWORKS, PRECISIONS
 
 EPSILON_SCHEDULES = ("report", "staged")
 DEVICES = ("cpu", "cuda")
@@ -55,6 +55,10 @@ class AgentConfig:
     # bfloat16: the network's matrix products in bfloat16 (parameters, Adam and the loss stay
     # float32), an optional speed mode for CPUs with bf16 units; never the reference's
     precision: str = choice("float32", PRECISIONS)
+    # fused: the paper network's conv2 as one product over rows and torch's fused Adam, ~15%
+    # (paper learner) to ~40% (code learner) less CPU per update, other rounding: never the
+    # reference's
+    kernels: str = choice("reference", KERNELS)
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
 
 
@@ -147,6 +151,8 @@ def validate(cfg: Config) -> Config:
                     stage,
                     "expected [until episode in 0 .. 100000, value in [0, 1]]",
                 )
+    if agent.kernels == "fused" and agent.precision != "float32":
+        fail("agent.kernels", agent.kernels, "fused kernels are float32 only (agent.precision)")
     if agent.memory_size < agent.batch_size:
         fail("agent.memory_size", agent.memory_size, "smaller than a batch")
     if agent.epsilon.floor > agent.epsilon.start:

@@ -24,6 +24,9 @@ REWARDS = tuple(REWARD_VARIANTS)
 NETWORKS = ("paper", "keras_as_run")  # the Q-network as the report has it, as Keras built it
 # The learner's matrix products: float32 (the reference), or bfloat16 by autocast (a speed mode)
 PRECISIONS = ("float32", "bfloat16")
+# How the learner's update is computed in float32: the reference kernels (every committed run's
+# bits), or fewer, larger ones that round differently (a speed mode, lcbench.agents.network)
+KERNELS = ("reference", "fused")
 STAGES = ("train", "test")
 
 # ----------------------------------------------------------------------------- tags

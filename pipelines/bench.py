@@ -20,7 +20,9 @@ Measured in one run, printed as each part finishes:
   stable_baselines3 is not installed (it is in the dev extra);
 - the ratios against issue 11's goals, each met or not;
 - the paper learner with its matrix products in bfloat16 (`agent.precision=bfloat16`), beside
-  float32 at each K: an optional speed mode, reported apart (no goal counts it).
+  float32 at each K: an optional speed mode, reported apart (no goal counts it);
+- both learners with `agent.kernels=fused` beside their reference kernels at each K (and the
+  paper learner's beside SB3): float32 with other rounding, reported apart from the goals.
 Everything it measures is `lcbench.bench`. CPU time is this process's (time.process_time): on a
 shared machine the steadier figure; wall time is printed beside it.
 
@@ -78,6 +80,8 @@ def run(c: BenchConfig, out=print) -> None:
         ("paper", c.batched_decisions),
         ("code", c.code_decisions),
         (bench.BF16_LEARNER, c.batched_decisions),
+        ("paper_fused", c.batched_decisions),
+        ("code_fused", c.code_decisions),
     )
     for name, decisions in sections:
         runs = [
@@ -90,18 +94,21 @@ def run(c: BenchConfig, out=print) -> None:
     out("\n".join(bench.format_peer(peer)))
     out("\n".join(bench.format_goals(batched, peer)))
     out("\n".join(bench.format_precision(batched, native_bfloat16())))
+    out("\n".join(bench.format_kernels(batched, peer)))
 
 
 def learner_configs(c: BenchConfig) -> dict[str, Config]:
     """The runs the batched section trains: the default world with the paper learner (agent
-    defaults), with the published code's (conf/agent/original_code.yaml) and with the paper
-    learner's matrix products in bfloat16 (reported apart), composed as the train entry point
-    composes them, with the bench's env overrides."""
+    defaults), with the published code's (conf/agent/original_code.yaml), with the paper
+    learner's matrix products in bfloat16 and both with fused kernels (reported apart),
+    composed as the train entry point composes them, with the bench's env overrides."""
     out = {}
     for name, agent, extra in (
         ("paper", "dqn_paper", []),
         ("code", "original_code", []),
         (bench.BF16_LEARNER, "dqn_paper", ["agent.precision=bfloat16"]),
+        ("paper_fused", "dqn_paper", ["agent.kernels=fused"]),
+        ("code_fused", "original_code", ["agent.kernels=fused"]),
     ):
         overrides = [f"agent={agent}", f"threads={c.train_threads}", "progress=false", *extra]
         cfg = to_config(compose_config("config", overrides))

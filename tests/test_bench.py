@@ -65,6 +65,11 @@ def test_every_bench_section_prints(bench_text):
         "paper_bf16 learner (paper network, bfloat16 matrix products; per decision 1 gradient",
         "bfloat16 matrix products (agent.precision=bfloat16, an optional speed mode",
         "  this CPU has bfloat16 units" if native_bfloat16() else "  this CPU has no bfloat16",
+        "paper_fused learner (paper network, fused kernels; per decision 1 gradient",
+        "code_fused learner (keras_as_run network, fused kernels; per decision 16 gradient",
+        "Fused kernels (agent.kernels=fused",
+        "  paper_fused (paper learner):",
+        "  code_fused (code learner):",
     ):
         assert expected in text, expected
     assert "nan" not in text.split("DQN training")[1]

@@ -5,7 +5,8 @@ A change that alters a trajectory or an update without bumping `lcbench.semantic
 tests/golden/semantics.json in the same commit, so review sees both. The learner's digest is
 kept per kind of CPU (`lcbench.semantics.cpu_kind`): its float rounding differs between an
 Intel Xeon and an AMD EPYC; the environment's and the short training run's digests are the same
-on both. On a CPU kind with no recorded learner digest that check is skipped, saying so. To
+on both. The fused kernels' learner digest (`agent.kernels=fused`) is kept per CPU kind too. On
+a CPU kind with no recorded learner digest that check is skipped, saying so. To
 regenerate after a deliberate change and a bump (other CPU kinds' learner digests are then
 dropped: record them on such a machine), or to record this CPU kind's (unchanged learner):
 
@@ -56,14 +57,15 @@ def env_digest() -> str:
     return h.hexdigest()[:16]
 
 
-def learner_digest() -> str:
-    """Losses, epsilon and final weights of two agents (one job) fed a fixed transition stream."""
+def learner_digest(kernels: str = "reference") -> str:
+    """Losses, epsilon and final weights of two agents (one job) fed a fixed transition stream,
+    with the reference kernels or `agent.kernels=fused`."""
     from lcbench.agents.dqn import DQNLearner
     from lcbench.agents.replay import Transitions
     from lcbench.config import AgentConfig
 
     torch.set_num_threads(1)
-    learner = DQNLearner(AgentConfig(memory_size=300), seeds=[0, 1])
+    learner = DQNLearner(AgentConfig(memory_size=300, kernels=kernels), seeds=[0, 1])
     g = torch.Generator().manual_seed(1)
     h = hashlib.sha256()
     for i in range(400):
@@ -119,6 +121,7 @@ def current() -> dict:
         "versions": {"env": semantics.ENV, "learner": semantics.LEARNER},
         "digests": {"env": env_digest(), "training": training_digest()},
         "learner_digests": {semantics.cpu_kind(): learner_digest()},
+        "fused_learner_digests": {semantics.cpu_kind(): learner_digest("fused")},
     }
 
 
@@ -145,17 +148,18 @@ def test_behaviour_changes_come_with_a_semantics_bump(stored_and_now):
     )
 
 
-def test_learner_changes_come_with_a_semantics_bump(stored_and_now):
+@pytest.mark.parametrize("digests", ["learner_digests", "fused_learner_digests"])
+def test_learner_changes_come_with_a_semantics_bump(stored_and_now, digests):
     from lcbench.semantics import cpu_kind
 
     stored, now = stored_and_now
-    recorded = stored["learner_digests"]
+    recorded = stored.get(digests, {})
     if cpu_kind() not in recorded:
         pytest.skip(
             f"no learner digest recorded for this CPU kind ({cpu_kind()!r}; recorded:"
             f" {', '.join(recorded)}): record it with python tests/test_semantics.py --write"
         )
-    assert now["learner_digests"][cpu_kind()] == recorded[cpu_kind()], (
+    assert now[digests][cpu_kind()] == recorded[cpu_kind()], (
         "the learner's updates changed but lcbench.semantics.LEARNER did not: bump it"
     )
 
@@ -166,7 +170,8 @@ def write() -> dict:
     if GOLDEN.exists():
         stored = json.loads(GOLDEN.read_text())
         if stored["versions"] == now["versions"]:
-            now["learner_digests"] = {**stored["learner_digests"], **now["learner_digests"]}
+            for digests in ("learner_digests", "fused_learner_digests"):
+                now[digests] = {**stored.get(digests, {}), **now[digests]}
     GOLDEN.parent.mkdir(exist_ok=True)
     GOLDEN.write_text(json.dumps(now, indent=2) + "\n")
     return now

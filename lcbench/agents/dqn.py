@@ -71,9 +71,10 @@ class DQNLearner:
         self.cfg, self.seeds, self.device = cfg, list(seeds), torch.device(device)
         k = len(self.seeds)
         nets = [_init_net(s, cfg.network) for s in self.seeds]  # initialised on CPU, as ever
-        self.online = StackedQNet.from_nets(nets, device=self.device, precision=cfg.precision)
-        self.target = StackedQNet(self.online.flat.clone(), False, cfg.network, cfg.precision)
-        self.adam = StackedAdam(self.online.flat, cfg.lr)
+        modes = {"precision": cfg.precision, "kernels": cfg.kernels}
+        self.online = StackedQNet.from_nets(nets, device=self.device, **modes)
+        self.target = StackedQNet(self.online.flat.clone(), False, cfg.network, **modes)
+        self.adam = StackedAdam(self.online.flat, cfg.lr, fused=cfg.kernels == "fused")
         self.memory = StackedMemory(
             k, cfg.memory_size, cfg.batch_size, cfg.two_memories, device=self.device
         )

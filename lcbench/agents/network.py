@@ -8,7 +8,10 @@ seeds in one process cheaper than K processes. Both go through `stacked_forward`
 one arithmetic path; a K = 1 module is the K = 1 case.
 
 The convolutions are matrix products over unfolded windows (valid, stride 1; tested equal to
-`nn.Conv2d`): at these sizes they beat oneDNN's convolution, and they batch over agents.
+`nn.Conv2d`): at these sizes they beat oneDNN's convolution, and they batch over agents. With
+`kernels="fused"` the paper network's conv2 is instead one product of every row of conv1's
+output with the kernel's four rows, summed shifted (`_ShiftedRows`): no 4x window copy, other
+rounding (each output sums four 128-term products instead of one 512-term one).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from torch import nn
 from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 
-from lcbench.names import NETWORKS, PRECISIONS
+from lcbench.names import KERNELS, NETWORKS, PRECISIONS
 
 GRID_SHAPE = (45, 3)
 N_ACTIONS = 3
@@ -156,6 +159,50 @@ class _RowWindows(torch.autograd.Function):
         return out
 
 
+class _ShiftedRows(torch.autograd.Function):
+    """The paper network's conv2 with `kernels="fused"`: h (K x n, 42, 128) -> (K, n x 39, 64).
+
+    Output row r is bias + sum over j of h[r + j] W_j, W_j the kernel's row j (64 x 128). One
+    batched product gives every h row times all four W_j, (K, n x 42, 256); the output adds
+    its four 64-wide blocks shifted by j rows. The backward places the output's gradient the
+    same way (a (n, 42, 4, 64) tensor, zero where a shifted row falls outside) and takes two
+    products with it. Same FLOPs (x 42/39) as the window product, no 6.4 MB (K = 5) window
+    tensor or its scatter-add backward."""
+
+    @staticmethod
+    def forward(ctx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        agents, kb, rows = weight.shape[0], h.shape[0], h.shape[1] - 3
+        n = kb // agents
+        kernel_rows = weight.view(agents, 64, 4, 128).transpose(1, 2).reshape(agents, 256, 128)
+        each = torch.bmm(h.view(agents, n * (rows + 3), 128), kernel_rows.transpose(1, 2))
+        each = each.view(agents, n, rows + 3, 4, 64)
+        out = torch.add(each[:, :, 0:rows, 0], bias.view(agents, 1, 1, 64))
+        for j in (1, 2, 3):
+            out += each[:, :, j : j + rows, j]
+        ctx.save_for_backward(h, kernel_rows)
+        return out.view(agents, n * rows, 64)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        h, kernel_rows = ctx.saved_tensors
+        agents, kb, rows = kernel_rows.shape[0], h.shape[0], h.shape[1] - 3
+        n = kb // agents
+        placed = grad.new_zeros(agents, n, rows + 3, 4, 64)
+        out_grad = grad.view(agents, n, rows, 64)
+        for j in range(4):
+            placed[:, :, j : j + rows, j] = out_grad
+        placed = placed.view(agents, n * (rows + 3), 256)
+        grad_h = grad_weight = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            grad_h = torch.bmm(placed, kernel_rows).view(kb, rows + 3, 128)
+        if ctx.needs_input_grad[1]:
+            per_row = torch.bmm(placed.transpose(1, 2), h.view(agents, n * (rows + 3), 128))
+            grad_weight = per_row.view(agents, 4, 64, 128).transpose(1, 2).reshape(agents, 64, 512)
+        if ctx.needs_input_grad[2]:
+            grad_bias = grad.sum(1)
+        return grad_h, grad_weight, grad_bias
+
+
 def _linear(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, into: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -207,11 +254,12 @@ def stacked_forward(
     ego: torch.Tensor,
     network="paper",
     grads_into: dict[str, torch.Tensor] | None = None,
+    kernels: str = "reference",
 ):
     """Q-values (K, B, 3) of K agents' networks, agent k on its own batch grid[k], ego[k].
 
     `p` maps the layout's names to tensors with a leading agent dimension K; `grads_into` may
-    name where a head weight's gradient goes (see `_linear`).
+    name where a head weight's gradient goes (see `_linear`); `kernels` is one of KERNELS.
     """
     into = grads_into or {}
     k, b = grid.shape[:2]
@@ -226,8 +274,12 @@ def stacked_forward(
         h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*61*41, 3
         h = h.reshape(k, b, KERAS_CONV_OUT)  # channels_last flatten: (row, column, channel)
     else:
-        h = _RowWindows.apply(h.reshape(k * b, rows - 3, 128)).view(k, b * (rows - 6), 512)
-        h = F.relu(_linear(h, *_pair(p, "conv.2")))
+        h = h.reshape(k * b, rows - 3, 128)
+        if kernels == "fused":
+            h = F.relu(_ShiftedRows.apply(h, *_pair(p, "conv.2")))
+        else:
+            h = _RowWindows.apply(h).view(k, b * (rows - 6), 512)
+            h = F.relu(_linear(h, *_pair(p, "conv.2")))
         h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*39, 3
         h = h.reshape(k, b, rows - 6, 3).transpose(2, 3).reshape(k, b, CONV_OUT)  # channel-major
     h = F.relu(_linear(_joined(h, ego), *_pair(p, "head.0"), into.get("head.0.weight")))
@@ -350,11 +402,14 @@ class StackedQNet:
         requires_grad: bool = True,
         network="paper",
         precision: str = "float32",
+        kernels: str = "reference",
     ) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
+        if kernels not in KERNELS:
+            raise ValueError(f"kernels {kernels!r} is not one of {KERNELS}")
         self.flat, self.network, self.requires_grad = flat, network, requires_grad
-        self.precision = precision
+        self.precision, self.kernels = precision, kernels
         self._grad: torch.Tensor | None = None  # the gradient buffer (flat_grad)
         self._views: list[torch.Tensor] = []
         self.params: dict[str, torch.Tensor] = {}
@@ -371,6 +426,7 @@ class StackedQNet:
         requires_grad: bool = True,
         device="cpu",
         precision: str = "float32",
+        kernels: str = "reference",
     ) -> StackedQNet:
         network = nets[0].network
         with torch.no_grad():
@@ -378,7 +434,7 @@ class StackedQNet:
                 unpacked(torch.cat([v.reshape(-1) for v in stacked_params(net).values()]), network)
                 for net in nets
             ]
-        return cls(torch.stack(rows).to(device), requires_grad, network, precision)
+        return cls(torch.stack(rows).to(device), requires_grad, network, precision, kernels)
 
     def flat_grad(self, grads: list[torch.Tensor]) -> torch.Tensor:
         """The gradients of `params` (in their order) as one (K, row_width) tensor in the flat
@@ -428,7 +484,7 @@ class StackedQNet:
         if self.requires_grad and torch.is_grad_enabled() and grid.shape[1] == 1:
             names = [name for name, _ in layout(self.network)]
             into = {n: v for n, v in zip(names, self._grad_views(), strict=True) if "head" in n}
-        return stacked_forward(self.params, grid, ego, self.network, into)
+        return stacked_forward(self.params, grid, ego, self.network, into, self.kernels)
 
     def copy_from(self, other: StackedQNet, agents: torch.Tensor) -> None:
         """Copy the parameters of the agents where `agents` (K,) is True from `other`."""

@@ -8,6 +8,10 @@ elementwise, so an agent's parameters do not depend on the others'.
 The step is the same sequence of torch operations on every element whichever way it runs (all
 agents in place, a subset on gathered copies, or all agents piece by piece: `_step_in_pieces`);
 tests/test_agents_learner.py checks each against the plain one-call step, bit for bit.
+
+With `fused` (`agent.kernels=fused`) the step is torch's own fused Adam kernel instead, one
+pass over each agent's row (`torch.optim.adam.adam(fused=True)`, each row with its own step
+count): a fraction of the ten passes' memory traffic, the same Adam, other rounding.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import math
 
 import torch
+from torch.optim.adam import adam as functional_adam
 
 # sqrt(v) is torch.sqrt, which on CPU is MKL's vsSqrt: not correctly rounded (it differs from
 # IEEE sqrt on ~0.6% of float32 inputs), so no other sqrt may replace it, and ~13x slower on
@@ -54,9 +59,11 @@ class StackedAdam:
         lr: float,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
+        fused: bool = False,
     ) -> None:
         self.params = params  # (K, P), updated in place
         self.lr, (self.beta1, self.beta2), self.eps = lr, betas, eps
+        self.fused = fused
         self.exp_avg = torch.zeros_like(params)
         self.exp_avg_sq = torch.zeros_like(params)
         self.steps = torch.zeros(params.shape[0], 1, dtype=torch.float64, device=params.device)
@@ -73,7 +80,9 @@ class StackedAdam:
     @torch.no_grad()
     def step(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
         """One Adam step for the agents where `mask` (K,) is True; the others are untouched."""
-        if bool(mask.all()):
+        if self.fused:
+            self._fused_step(mask.nonzero().flatten().tolist(), grad)
+        elif bool(mask.all()):
             if self._in_pieces(grad):
                 self._step_in_pieces(grad)
             else:
@@ -99,6 +108,31 @@ class StackedAdam:
         self.params[rows] = self.params[rows] - update
         self.exp_avg[rows] = m
         self.exp_avg_sq[rows] = v
+
+    def _fused_step(self, agents: list[int], grad: torch.Tensor) -> None:
+        """torch's fused Adam on each of `agents`' rows: every row is a tensor of its own with
+        its own step count (the kernel's bias corrections), so an agent's arithmetic does not
+        depend on which others step with it."""
+        if not agents:
+            return
+        steps = [self.steps[a, 0].to(self.params.dtype) for a in agents]  # the kernel adds 1
+        functional_adam(
+            [self.params[a] for a in agents],
+            [grad[a] for a in agents],
+            [self.exp_avg[a] for a in agents],
+            [self.exp_avg_sq[a] for a in agents],
+            [],
+            steps,
+            fused=True,
+            amsgrad=False,
+            beta1=self.beta1,
+            beta2=self.beta2,
+            lr=self.lr,
+            weight_decay=0.0,
+            eps=self.eps,
+            maximize=False,
+        )
+        self.steps[agents] += 1
 
     def _step_in_pieces(self, grad: torch.Tensor) -> None:
         """`_step` for every agent: the same operations, on consecutive PIECE-element pieces of

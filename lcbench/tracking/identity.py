@@ -87,6 +87,8 @@ def config_hash(cfg: Config, stage: str = "train") -> str:
         values.pop("device", None)
     if values["agent"].get("precision") == "float32":  # likewise
         values["agent"].pop("precision")
+    if values["agent"].get("kernels") == "reference":  # likewise
+        values["agent"].pop("kernels")
     values["env"] = acting_values(values["env"])  # options that cannot act are not hashed
     values["semantics"] = semantics_of(cfg)
     blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
