@@ -144,7 +144,13 @@ def test_goals_say_met_or_not_met():
 
 
 def test_flop_count_of_the_paper_network():
-    assert 43e6 < bench.forward_flop(16) < 46e6  # issue 4's ~45 MFLOP per forward pass
+    # per transition, valid convolutions over the 45 x 3 grid: conv1 (4, 2) 42 x 2 x 64 outputs
+    # of 8 MACs, conv2 (4, 2) 39 x 1 x 64 of 64 x 8, conv3 (1, 1) 39 x 1 x 3 of 64, then the
+    # head on the 117 + 3 flatten
+    per = 42 * 2 * 64 * 8 + 39 * 64 * 512 + 39 * 3 * 64 + (120 * 256 + 256 * 64 + 64 * 3)
+    assert per == 43_008 + 1_277_952 + 7_488 + 47_296
+    assert bench.forward_flop(16) == 2.0 * 16 * per == 44_023_808.0  # issue 4's ~45 MFLOP
+    assert bench.forward_flop(1) == 2.0 * per
 
 
 def test_flop_count_of_the_keras_network():

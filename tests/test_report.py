@@ -20,8 +20,9 @@ from conftest import REPO, free_port
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
+from lcbench.report import figures, tables
 from lcbench.report.build import GifConfig, ReportConfig, build_report
-from lcbench.report.data import current_semantics
+from lcbench.report.data import RunData, current_semantics
 from lcbench.report.tables import BootstrapConfig
 
 SEEDS = (0, 1, 2)
@@ -357,6 +358,107 @@ def test_paper_table_numbers_match_the_store(report):
     assert float(ro["safety_rate"]) == 1.0 and float(ro["safety_rate_lo"]) == 1.0
     assert int(rows["keep_lane"]["n_seeds"]) == 0 and rows["keep_lane"]["avg_speed_mph"] == ""
     assert "paper_collisions_per_100km" not in rows["dqn"]
+
+
+# docs/paper.md, "Results to regenerate": the report's table (10 test episodes after 100
+# training episodes, one seed) and its figure "Frequency of lane changes" (training mean 64.1).
+PAPER = {
+    "dqn": {"avg_speed_mph": "46", "lane_changes": "36.20", "safety_rate": "0.2"},
+    "rule_dqn": {"avg_speed_mph": "47", "lane_changes": "8.80", "safety_rate": "0.8"},
+}
+PAPER_TRAIN_LANE_CHANGES, PAPER_TEST_LANE_CHANGES = 64.1, 10
+
+
+def test_every_paper_value_is_the_reports_own(report):
+    """Each of the paper's six numbers beside the method it belongs to, in the CSV (as numbers)
+    and in the Markdown table (as the paper prints them); no other method has one."""
+    assert tables.PAPER_VALUES == {
+        method: {key: float(text) for key, text in values.items()}
+        for method, values in PAPER.items()
+    }
+    assert tables.PAPER_TEXT == PAPER
+    assert (figures.REPORT_TRAIN_MEAN, figures.REPORT_TEST_MEAN) == (64.1, 10.0)
+    rows = {r["method"]: r for r in _rows(report.out_dir / "paper_table.csv")}
+    for method in rows:
+        for key in ("avg_speed_mph", "lane_changes", "safety_rate"):
+            got = rows[method][f"paper_{key}"]
+            if method in PAPER:
+                assert float(got) == float(PAPER[method][key]), (method, key)
+            else:
+                assert got == "", (method, key)
+    md = (report.out_dir / "paper_table.md").read_text().split("\n\n")
+    (table,) = [t for t in md if t.startswith("| Method |") and "| Paper |" in t]  # the first
+    lines = table.splitlines()
+    paper_cols = [i for i, h in enumerate(lines[0].split(" | ")) if h == "Paper"]
+    assert len(paper_cols) == 3
+    for method, label in (("dqn", "DQN"), ("rule_dqn", "Rule-based DQN")):
+        (line,) = [line for line in lines if line.startswith(f"| {label} | ")]
+        cells = line.split(" | ")
+        expected = [PAPER[method][k] for k in ("avg_speed_mph", "lane_changes", "safety_rate")]
+        assert [cells[i] for i in paper_cols] == expected, method
+
+
+def test_the_lane_change_sentence_beside_the_figure(report):
+    """The first 10 of the 12 training episodes (60 - ep + seed for DQN, 50 - ep + seed for
+    rule-based DQN: 56.5 and 46.5 over seeds 0, 1, 2; all 12 would give 55.5 and 45.5) and the
+    test episodes (31.0; 8.9 with seed 0's resumed step), next to the report's 64.1 / ~10."""
+    page = (report.out_dir / "index.html").read_text()
+    assert (
+        "Mean lane changes per episode, first (up to) 10 training episodes / test episodes, "
+        "over seeds: DQN 56.5 / 31.0; Rule-based DQN 46.5 / 8.9; Rules only n/a / 5.0 "
+        f"(the report: {PAPER_TRAIN_LANE_CHANGES} / about {PAPER_TEST_LANE_CHANGES}, "
+        "rule-based DQN, one seed)."
+    ) in page
+
+
+def _run_data(runs: list[tuple[str, str, str, str, str, list[float]]]) -> RunData:
+    """Runs (run_id, stage, method, experiment, reward, lane changes per episode), the
+    episodes logged in reverse step order."""
+    run_rows, episodes = [], []
+    for run_id, stage, method, experiment, reward, values in runs:
+        run_rows.append(
+            {
+                "run_id": run_id,
+                "stage": stage,
+                "method": method,
+                "experiment": experiment,
+                "reward": reward,
+            }
+        )
+        for step in reversed(range(len(values))):
+            episodes.append({"run_id": run_id, "step": step, "lane_changes": values[step]})
+    return RunData(pd.DataFrame(run_rows), pd.DataFrame(episodes), "sqlite:///unused.db")
+
+
+def test_lane_change_means_of_a_constructed_store():
+    """Per method: the mean over seeds of its first 10 training episodes (by step) and of all
+    its test episodes; another experiment's or reward's runs do not count."""
+    data = _run_data(
+        [
+            # first 10: 0..9 (4.5) and 20..38 by twos (29): 16.75 over both; the 11th and 12th
+            # episodes (1000) do not count
+            ("a", "train", "rule_dqn", "paper_table", "paper", [*range(10), 1000.0, 1000.0]),
+            ("b", "train", "rule_dqn", "paper_table", "paper", [*range(20, 40, 2), 1000.0]),
+            ("c", "test", "rule_dqn", "paper_table", "paper", [4.0, 6.0, 11.0]),  # 7
+            ("d", "test", "rule_dqn", "paper_table", "paper", [3.0, 6.0, 6.0]),  # 5: 6.0 both
+            ("e", "test", "mobil", "paper_table", "paper", [2.0, 3.0]),
+            ("f", "train", "dqn", "paper_table", "paper", [70.0] * 4 + [10.0] * 4),  # 40.0
+            ("g", "train", "rule_dqn", "other", "paper", [500.0] * 10),
+            ("h", "test", "rule_dqn", "paper_table", "chain_collision", [500.0] * 10),
+            ("i", "test", "keep_lane", "other", "paper", [500.0]),
+        ]
+    )
+    sentence = figures.lane_change_means(data, experiment="paper_table")
+    assert sentence == (
+        "Mean lane changes per episode, first (up to) 10 training episodes / test episodes, "
+        "over seeds: DQN 40.0 / n/a; Rule-based DQN 16.8 / 6.0; MOBIL n/a / 2.5 "
+        "(the report: 64.1 / about 10, rule-based DQN, one seed)."
+    )
+    three = figures.lane_change_means(data, experiment="paper_table", n_train=3, methods=["dqn"])
+    assert "over seeds: DQN 70.0 / n/a (" in three
+    other = figures.lane_change_means(data, experiment="other", methods=["rule_dqn", "keep_lane"])
+    assert "Rule-based DQN 500.0 / n/a; Keep lane n/a / 500.0 (" in other
+    assert figures.lane_change_means(data, experiment="none") == "No lane-change data to average."
 
 
 def test_paper_markdown_and_latex(report):

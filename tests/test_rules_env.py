@@ -10,9 +10,9 @@ import math
 
 import numpy as np
 import pytest
-from scenes import DT, KEEP, LEFT, MPH, RIGHT, make, step
+from scenes import DT, KEEP, LEFT, MPH, RIGHT, make, scene, step
 
-from lcbench.env import LaneChangeEnv
+from lcbench.env import EnvConfig, LaneChangeEnv
 from lcbench.env.lane_change_env import chain_collisions
 from lcbench.env.reward import reward_params
 
@@ -121,6 +121,54 @@ def test_a_slow_car_in_the_target_lane_slows_the_ego_during_a_change():
     )
     assert info["lane_changed"]
     assert rec.speed[0] == pytest.approx(20.0 - 5.0 * DT)
+
+
+# --------------------------------------------------------------------------- the rule filter
+def test_the_envs_rule_filter_has_the_papers_settings():
+    """docs/paper.md, "The rule filter": 100 points of 0.02 s (2 s), threshold 8 m, the ego
+    reaching the target lane centre 30 m on; the published code's gap rule: 25 m ahead, 30 m
+    behind. These are EnvConfig's defaults, and the filter the env builds is made of them."""
+    rules = EnvConfig().rules
+    assert (rules.enabled, rules.check) == (False, "trajectory")
+    assert (rules.horizon_steps, rules.step_s, rules.threshold_m) == (100, 0.02, 8.0)
+    assert (rules.gap_ahead_m, rules.gap_behind_m) == (25.0, 30.0)
+    f = make(rules={"enabled": True}).rule_filter
+    assert (f.horizon_steps, f.step_s, f.threshold_m, f.merge_distance_m) == (100, 0.02, 8.0, 30.0)
+    f = make(rules={"horizon_steps": 90, "step_s": 0.015, "threshold_m": 7.5}).rule_filter
+    assert (f.horizon_steps, f.step_s, f.threshold_m) == (90, 0.015, 7.5)  # read from the config
+
+
+def filter_verdict(car: tuple[float, int, float], **rules) -> tuple[bool, bool]:
+    """(rule_filter_allows, not info["rule_vetoed"]) for a change from the middle lane into the
+    left one (d = 4 -> 0) of an ego at 20 m/s, with `car` (dx, lane 0, speed) in the target
+    lane and a car 40 m ahead in the ego's lane (so the change is valid)."""
+    env = make(rules={"enabled": True, **rules})
+    placed = {"ego_lane": 1, "ego_speed": 20.0, "cars": [(40.0, 1, 20.0), car]}
+    scene(env, **placed)
+    allows = env.rule_filter_allows(0)
+    _, _, info = step(env, LEFT, **placed)
+    assert info["lane_changed"] == (not info["rule_vetoed"])
+    return allows, not info["rule_vetoed"]
+
+
+@pytest.mark.parametrize("gap, allowed", [(7.99, False), (8.01, True)])
+def test_the_env_vetoes_a_change_closer_than_8_m(gap, allowed):
+    # A car in the target lane at the ego's speed: the gap stays, and from t = 1.5 s (the ego
+    # 30 m on, in the lane) the predicted distance is the gap itself.
+    assert filter_verdict((gap, 0, 20.0)) == (allowed, allowed)
+    assert filter_verdict((gap, 0, 20.0), threshold_m=gap - 0.05) == (True, True)  # configured
+
+
+@pytest.mark.parametrize("gap, allowed", [(57.6, False), (58.4, True)])
+def test_the_env_predicts_2_s_ahead(gap, allowed):
+    # A car `gap` behind in the target lane, closing at 25 m/s: from t = 1.5 s the ego is in the
+    # lane and the distance is gap - 25 t. At 2 s: 7.6 m (vetoed) / 8.4 m (allowed); a horizon
+    # ending at 1.98 s (99 points, or 90, or 0.015 s steps) sees 8.1 m and over, so allows
+    # both; one ending at 2.02 s (101 points) sees 7.9 m and vetoes both.
+    assert filter_verdict((-gap, 0, 45.0)) == (allowed, allowed)
+    end = 100 * 0.02
+    assert (gap - 25.0 * end >= 8.0) == allowed
+    assert gap - 25.0 * 1.98 > 8.0 and gap - 25.0 * 2.02 < 8.0
 
 
 # --------------------------------------------------------------------------- reward
@@ -357,3 +405,33 @@ def test_traffic_stays_in_the_window_with_desired_speeds_in_range(core):
         desired = np.array([v.target_speed for v in env.traffic.traffic])
     assert np.all((desired >= 13.0) & (desired <= 21.0))
     assert desired.std() > 0.5  # drawn, not one value
+
+
+def desired_speeds(core: str, seeds=range(6), **config) -> np.ndarray:
+    """The desired speeds drawn at reset for dense traffic (up to 90 cars), over six laps."""
+    env = LaneChangeEnv(config={"lap_length_m": 400.0, "traffic_density": 60.0, **config})
+    out = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        if core == "fast":
+            out.append(env.traffic.core.tv[env.traffic.core.lap_rows(0)])
+        else:
+            out.append([v.target_speed for v in env.traffic.traffic])
+    env.close()
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("core", ["fast", "highway_env"])
+def test_desired_speeds_are_uniform_over_13_to_21_m_s(core):
+    """docs/contracts.md: traffic_speed_range [13, 21], desired speeds uniform over it. Some 450
+    draws of U(13, 21) come within 0.1 m/s of either end (each misses with p < 1%), so a
+    range narrowed or shifted by 0.1 m/s fails; a wider one puts draws outside it."""
+    assert EnvConfig().traffic_speed_range == [13.0, 21.0]
+    desired = desired_speeds(core, traffic_core=core)
+    assert len(desired) > 400
+    assert 13.0 <= desired.min() < 13.1 and 20.9 < desired.max() <= 21.0
+    # uniform: each of the range's quarters holds about a quarter of the draws
+    counts = np.histogram(desired, bins=4, range=(13.0, 21.0))[0]
+    assert np.all(np.abs(counts / len(desired) - 0.25) < 0.06), counts
+    narrow = desired_speeds(core, seeds=[0], traffic_core=core, traffic_speed_range=[16.0, 16.5])
+    assert 16.0 <= narrow.min() < narrow.max() <= 16.5  # the env draws from the configured range

@@ -205,8 +205,14 @@ def test_traffic_that_does_not_see_the_ego_runs_into_it(cars, ego_speed, sees, c
     "dx, gap_allows, trajectory_allows",
     [
         (-25.0, False, True),  # 25 m behind at the same speed: inside 30 m, never within 8 m
+        (-29.99, False, True),  # just inside 30 m behind
+        (-30.0, True, True),  # 30 m behind is not "within" (gap > -30 vetoes)
+        (-30.01, True, True),
         (-31.0, True, True),
         (24.0, False, True),
+        (24.99, False, True),  # just inside 25 m ahead
+        (25.0, True, True),  # 25 m ahead is not "within" (gap < 25 vetoes)
+        (25.01, True, True),
         (26.0, True, True),
         (6.0, False, False),  # both refuse a car alongside
     ],
