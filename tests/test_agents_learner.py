@@ -151,7 +151,20 @@ def test_an_agents_checkpoint_continues_identically_in_another_slot():
         )
         assert original.update([0]).get(0) == moved.update([1]).get(1)
     assert torch.equal(original.online.flat[0], moved.online.flat[1])
-    assert original.act(*(torch.rand(1, 45, 3), torch.rand(1, 3)), [0.3]) is not None
+    # the same actions on the same observations: greedy, and epsilon-greedy (the moved agent
+    # has the original's exploration generator too). Inputs spread over [-3, 3], where this
+    # network's greedy actions are not all one action (on [-1, 1] they are all 1).
+    g = torch.Generator().manual_seed(5)
+    grid, ego = torch.rand(40, 45, 3, generator=g) * 6 - 3, torch.rand(40, 3, generator=g) * 6 - 3
+    greedy, explored = [], []
+    for k in range(40):
+        one = (grid[k : k + 1], ego[k : k + 1])
+        two = (torch.cat([grid[k : k + 1]] * 2), torch.cat([ego[k : k + 1]] * 2))
+        greedy.append(original.act(*one, [0.0])[0])
+        assert moved.act(*two, [None, 0.0]) == [None, greedy[-1]]
+        explored.append(original.act(*one, [0.5])[0])
+        assert moved.act(*two, [None, 0.5]) == [None, explored[-1]]
+    assert set(greedy) == {0, 1, 2} and explored != greedy
 
 
 def test_stacked_adam_is_torchs_adam_for_each_agent():

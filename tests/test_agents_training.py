@@ -158,10 +158,19 @@ def test_reloaded_checkpoint_picks_the_same_greedy_actions():
     assert reloaded.updates == learner.updates and len(reloaded.memory) == len(learner.memory)
 
 
-@pytest.mark.parametrize("name", sorted(BASELINES))
-def test_baselines_drive_a_lap(name):
+@pytest.mark.parametrize(
+    "name, density, vetoes",
+    [
+        ("keep_lane", 10.0, "none"),
+        ("mobil", 10.0, "none"),  # the filter off
+        ("rules_only", 10.0, "none"),  # it asks only for lanes the filter allows
+        ("mobil", 30.0, "some"),  # the filter on, in denser traffic: it cancels requests
+    ],
+)
+def test_baselines_drive_a_lap(name, density, vetoes):
     cfg = _cfg(lap=400.0)
-    cfg.env.rules.enabled = name == "rules_only"
+    cfg.env.rules.enabled = name == "rules_only" or vetoes == "some"
+    cfg.env.traffic_density = density
     laps = LoopedLaps(cfg.env, [0], "test")
     policy = BASELINES[name](laps.envs[0])
     obs, info = laps.reset(0, 0)
@@ -175,7 +184,10 @@ def test_baselines_drive_a_lap(name):
         assert set(actions) == {0} and info["episode_lane_changes"] == 0
     else:  # they only ask for lanes that exist: every request is executed or vetoed
         requests = sum(a != 0 for a in actions)
+        assert requests > 0
         assert info["episode_lane_changes"] == requests - info["episode_rule_vetoes"]
+        assert (info["episode_rule_vetoes"] > 0) == (vetoes == "some")
+        assert info["episode_lane_changes"] > 0
 
 
 def test_test_episodes_carry_every_metric_the_report_reads():

@@ -106,7 +106,13 @@ def test_a_replay_drives_the_colliding_laps_again_exactly_and_classifies_each_co
     assert sum(kinds.values()) == sum(logged[e]["collisions"] for e in colliding)
     # an ego that keeps its lane never changes lanes into anything
     assert kinds["ego_cut_in"] == kinds["ahead_changing"] == kinds["both_changing"] == 0
-    assert set(kinds) == set(KINDS)
+    # every kind, in KINDS' order, counted from the contacts themselves: here both collisions
+    # (laps 0 and 2) are traffic cutting into the lane of an ego that does not yield
+    contacts = [c.kind for lap in replay.contacts for c in lap]
+    assert list(kinds) == list(KINDS)
+    assert kinds == {kind: contacts.count(kind) for kind in KINDS}
+    assert kinds == {**dict.fromkeys(KINDS, 0), "other_cut_in": 2}
+    assert tally([]) == dict.fromkeys(KINDS, 0)
 
 
 def test_a_replay_that_logs_other_values_than_the_run_is_refused():

@@ -5,6 +5,7 @@ calibration tables, each checked against the runs' own episodes read back from M
 from __future__ import annotations
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -98,26 +99,71 @@ def _test_means(client, exp_id, world, method, metric, experiment="smoke_claims"
     return out
 
 
+def _expected_verdict(differences: list[float], sign: int) -> str:
+    """A claim of no margin over two seeds: the percentile bootstrap of the mean of two
+    differences spans them (min to max), so the claim holds when both go its way (sign), is
+    reversed when both go the other, and is not resolved otherwise."""
+    if all(sign * d > 0 for d in differences):
+        return "holds"
+    if all(sign * d < 0 for d in differences):
+        return "reversed"
+    return "not resolved"
+
+
+def _calibration_runs(client, exp_id) -> dict[tuple, dict[str, float]]:
+    """Per (density, desired speeds, traffic sees ego, method) of the calibration sweep's test
+    runs (one seed, one lap each): the lap's speed, lane changes and cars sensed, and its
+    collisions per 100 km, read from MLflow."""
+    runs = client.search_runs(
+        [exp_id],
+        "tags.`lcbench.stage` = 'test' and tags.`lcbench.experiment` = 'smoke_calibration'",
+    )
+    out = {}
+    for run in runs:
+        p = run.data.params
+
+        def episodes(metric, run_id=run.info.run_id):
+            return [m.value for m in client.get_metric_history(run_id, f"test/{metric}")]
+
+        low, high = json.loads(p["env.traffic_speed_range"])
+        key = (
+            float(p["env.traffic_density"]),
+            f"{low:g}–{high:g} m/s",
+            p["env.traffic_sees_ego"],
+            run.data.tags["lcbench.method"],
+        )
+        assert key not in out, key
+        out[key] = {
+            "avg_speed_mph": np.mean(episodes("avg_speed_mph")),
+            "lane_changes": np.mean(episodes("lane_changes")),
+            "sensed_vehicles": np.mean(episodes("sensed_vehicles")),
+            "collisions_per_100km": sum(episodes("collisions"))
+            / sum(episodes("distance_m"))
+            * 100_000.0,
+            "n_episodes": len(episodes("avg_speed_mph")),
+        }
+    return out
+
+
 def test_the_claims_matrix_is_the_runs_paired_differences(smoke):
     client, exp_id, out = smoke
     matrix = {(r["world"], r["claim"]): r for r in _rows(out / "claims_matrix.csv")}
     assert {w for w, _ in matrix} == set(WORLDS) and len(matrix) == 5 * len(WORLDS)
     for world in WORLDS:
-        for claim, metric, baseline in (
-            ("C3", "lane_changes", "dqn"),
-            ("C4", "avg_speed_mph", "rules_only"),
+        for claim, metric, baseline, sign in (
+            ("C3", "lane_changes", "dqn", -1),  # fewer lane changes
+            ("C4", "avg_speed_mph", "rules_only", +1),  # faster
         ):
             a = _test_means(client, exp_id, world, "rule_dqn", metric)
             b = _test_means(client, exp_id, world, baseline, metric)
             assert sorted(a) == sorted(b) == [0, 1]
-            expected = np.mean([a[s] - b[s] for s in (0, 1)])
+            differences = [a[s] - b[s] for s in (0, 1)]
             row = matrix[(world, claim)]
-            assert float(row["difference"]) == pytest.approx(expected), (world, claim)
-            assert int(row["n_seeds"]) == 2 and row["verdict"] in (
-                "holds",
-                "reversed",
-                "not resolved",
-            )
+            assert float(row["difference"]) == pytest.approx(np.mean(differences)), (world, claim)
+            assert float(row["low"]) == pytest.approx(min(differences)), (world, claim)
+            assert float(row["high"]) == pytest.approx(max(differences)), (world, claim)
+            assert int(row["n_seeds"]) == 2 and row["seeds"] == "0,1"
+            assert row["verdict"] == _expected_verdict(differences, sign), (world, claim)
 
 
 def test_the_code_world_runs_the_code_learner_and_world(smoke):
@@ -150,7 +196,19 @@ def test_the_one_at_a_time_table_and_the_calibration(smoke):
     )
     calibration = _rows(out / "calibration.csv")
     assert len(calibration) == 2 * 2 * 2 * 2  # density x speeds x yields x two baselines
+    runs = _calibration_runs(client, exp_id)
+    assert sorted(runs) == sorted(
+        (density, speeds, sees, method)
+        for density in (5.0, 20.0)
+        for speeds in ("13–21 m/s", "18–24 m/s")
+        for sees in ("True", "False")
+        for method in ("keep_lane", "rules_only")
+    )
     for row in calibration:
-        assert float(row["sensed_vehicles"]) >= 0 and float(row["avg_speed_mph"]) > 0
+        key = (float(row["density"]), row["speed_range"], row["sees_ego"], row["method"])
+        expected = runs[key]
+        for column, value in expected.items():
+            assert float(row[column]) == pytest.approx(value), (key, column)
+    assert len({row["sensed_vehicles"] for row in calibration}) > 1  # the traffic differs
     page = (out / "index.html").read_text()
     assert "Claims matrix" in page and "Calibration" in page

@@ -16,6 +16,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from mlflow.tracking import MlflowClient
+from test_policy_model import spread
 
 from lcbench import tracking
 from lcbench.env import LaneChangeEnv
@@ -109,7 +110,10 @@ def test_smoke_sweep_logs_every_contract_metric(tmp_path):
     points = "tags.`lcbench.stage` != 'sweep'"  # the sweep's own run is not a point's
     runs = client.search_runs([exp.experiment_id], points, max_results=100)
     assert all(r.info.status == "FINISHED" for r in runs)
-    observations = _observations()
+    far = spread()  # where a smoke policy's greedy actions differ (on the env's: one action)
+    observations = _observations() + [
+        {"grid": g, "ego": e} for g, e in zip(far["grid"], far["ego"], strict=True)
+    ]
     by = {(r.data.tags["lcbench.method"], r.data.tags["lcbench.stage"]): r for r in runs}
     assert sorted(by) == sorted(
         [(m, "test") for m in METHODS] + [("dqn", "train"), ("rule_dqn", "train")]
@@ -125,9 +129,12 @@ def test_smoke_sweep_logs_every_contract_metric(tmp_path):
         assert by[(method, "test")].data.tags["lcbench.train_run_id"] == train.info.run_id
         policy = load_greedy_policy(train.info.run_id, uri)  # what other stages use
         state = tracking.load_q_network(client, train.info.run_id)
+        greedy = []
         for obs in observations:
             q = _q_values(state, obs)
-            assert policy(obs) == int(torch.argmax(q)), (method, q)
+            greedy.append(int(torch.argmax(q)))
+            assert policy(obs) == greedy[-1], (method, q)
+        assert set(greedy) == {0, 1, 2}, method  # a loader answering one action fails
     for method in METHODS:
         test = by[(method, "test")]
         episodes = {}

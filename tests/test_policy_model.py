@@ -43,6 +43,24 @@ def observations(n: int = 40, every: int = 1, lap_m: float = 300.0) -> dict[str,
     return {key: np.stack([o[key] for o in out]) for key in ("grid", "ego")}
 
 
+def spread(n: int = 200, scale: float = 30.0, seed: int = 0) -> dict[str, np.ndarray]:
+    """Inputs far outside the env's range (every cell and ego value uniform in [-30, 30]),
+    seeded: where a barely trained (or freshly initialised) network's greedy actions differ.
+    On the env's own observations they are one action, which a loader that answers a constant
+    would match."""
+    rng = np.random.default_rng(seed)
+    return {
+        "grid": rng.uniform(-scale, scale, (n, 45, 3)).astype(np.float32),
+        "ego": rng.uniform(-scale, scale, (n, 3)).astype(np.float32),
+    }
+
+
+def mixed(n: int = 40, **kwargs) -> dict[str, np.ndarray]:
+    """`observations(n)`, then `spread()`: one batch."""
+    real, far = observations(n, **kwargs), spread()
+    return {key: np.concatenate([real[key], far[key]]) for key in ("grid", "ego")}
+
+
 def one_by_one(policy, batch: dict[str, np.ndarray]) -> list[int]:
     return [policy({"grid": g, "ego": e}) for g, e in zip(batch["grid"], batch["ego"], strict=True)]
 
@@ -98,10 +116,11 @@ def test_a_finished_train_run_holds_its_greedy_policy_as_an_mlflow_model(trained
     pyfunc = mlflow.pyfunc.load_model(f"runs:/{run_id}/{POLICY_MODEL}")
     assert pyfunc.metadata.signature == SIGNATURE
     assert pyfunc.metadata.metadata["network"] == "paper"
-    batch = observations()
+    batch = mixed()
     actions = pyfunc.predict(batch)
     assert actions.dtype == np.int64 and actions.shape == (len(batch["grid"]),)
-    assert actions.tolist() == one_by_one(greedy_policy(state), batch)
+    expected = one_by_one(greedy_policy(state), batch)
+    assert actions.tolist() == expected and set(expected) == {0, 1, 2}
     assert actions.tolist() == one_by_one(load_greedy_policy(run_id, uri), batch)  # test stage's
     example = pyfunc.input_example
     assert example["grid"].shape == (2, 45, 3) and example["ego"].dtype == np.float32
@@ -126,14 +145,15 @@ def test_both_networks_are_served_alike(trained, fluent_uri):
 def test_a_run_with_only_the_state_dict_falls_back_to_it_in_one_line(trained, caplog):
     uri, client, exp_id, _, _ = trained
     run = tracking.start_run(client, exp_id, "old", {})
-    torch.manual_seed(2)
+    torch.manual_seed(5)  # weights whose greedy actions on `spread()` are all three
     state = make_actor().state_dict()
     run.save_q_network(state)
     run.finish()
     with caplog.at_level(logging.INFO, logger="lcbench"):
         policy = load_greedy_policy(run.run_id, uri)
-    batch = observations(8)
-    assert one_by_one(policy, batch) == one_by_one(greedy_policy(state), batch)
+    batch = mixed(8)
+    expected = one_by_one(greedy_policy(state), batch)
+    assert one_by_one(policy, batch) == expected and set(expected) == {0, 1, 2}
     lines = [r.getMessage() for r in caplog.records if "has no MLflow Model" in r.getMessage()]
     assert len(lines) == 1 and run.run_id in lines[0] and "model/q_network.pt" in lines[0]
 
@@ -211,9 +231,10 @@ def test_a_run_stopped_while_logging_its_policy_resumes_and_logs_it(tmp_path, mo
     history = client.get_metric_history(run.info.run_id, "train/decisions")
     assert sorted(m.step for m in history) == [0, 1]  # no episode trained or logged twice
     state = tracking.load_q_network(client, run.info.run_id)
-    batch = observations(8)
+    batch = mixed(8)
     policy = load_greedy_policy(run.info.run_id, uri)
-    assert one_by_one(policy, batch) == one_by_one(greedy_policy(state), batch)
+    expected = one_by_one(greedy_policy(state), batch)
+    assert one_by_one(policy, batch) == expected and set(expected) == {0, 1, 2}
     assert find_policy_model(client, run.info.run_id) is not None
 
 
@@ -237,9 +258,11 @@ def test_a_registered_version_carries_the_test_metrics(trained, fluent_uri):
     again = register_policy(client, run_id)
     assert not again.new and str(again.version.version) == "1"
     fluent_uri(uri)
-    batch = observations(8)
+    batch = mixed(8)
     latest = mlflow.pyfunc.load_model(f"models:/{REGISTERED_MODEL}/latest")
-    assert latest.predict(batch).tolist() == one_by_one(load_greedy_policy(run_id, uri), batch)
+    expected = one_by_one(greedy_policy(tracking.load_q_network(client, run_id)), batch)
+    assert latest.predict(batch).tolist() == expected and set(expected) == {0, 1, 2}
+    assert expected == one_by_one(load_greedy_policy(run_id, uri), batch)
 
 
 def _finished_train_run(client, exp_id, tested: bool) -> str:
