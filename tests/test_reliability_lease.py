@@ -6,10 +6,12 @@ and one that has exited for "an owner killed with kill -9"."""
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from conftest import REPO
@@ -213,7 +215,26 @@ def test_a_test_run_in_progress_elsewhere_is_not_run_twice(store, other_process)
     assert [r.info.run_id for r in client.search_runs([exp_id])] == [busy.run_id]
 
 
-def _launch_twice(spawn, uri: str, tmp_path, tag: str):
+def _wait_for_running_train_run(db, first, timeout: float = 180.0) -> None:
+    """Until the first process's train run is in the store, RUNNING (read only once the store
+    is there: a client would create an empty one)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert first.poll() is None, "the first process ended before its run appeared"
+        if db.exists():
+            client = MlflowClient(tracking_uri=f"sqlite:///{db}")
+            exp = client.get_experiment_by_name("lcbench")
+            query = "tags.`lcbench.stage` = 'train' and attributes.status = 'RUNNING'"
+            if exp is not None and client.search_runs([exp.experiment_id], query):
+                return
+        time.sleep(0.2)
+    raise AssertionError("the first process's train run did not appear")
+
+
+def _launch_twice(spawn, uri: str, tmp_path, tag: str, staggered: bool = False):
+    """The same command twice: at once, or (`staggered`) the second once the first has
+    created its train run and waits 60 s to settle its claim on it, so that the second
+    meets a run driven by a live owner."""
     cmd = [
         sys.executable,
         "-m",
@@ -227,32 +248,48 @@ def _launch_twice(spawn, uri: str, tmp_path, tag: str):
         "progress=false",
         f"tracking.uri={uri}",
     ]
-    procs = [
-        spawn(
+
+    def start(i: int, settle: str = "0.2"):
+        return spawn(
             [*cmd, f"hydra.run.dir={tmp_path / f'{tag}{i}'}"],
             cwd=REPO,
+            env={**os.environ, "LCBENCH_LEASE_SETTLE_S": settle},
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
-        for i in range(2)
-    ]
+
+    if staggered:
+        first = start(0, settle="60")
+        _wait_for_running_train_run(Path(uri.removeprefix("sqlite:///")), first)
+        procs = [first, start(1)]
+    else:
+        procs = [start(0), start(1)]
     return [(p, *p.communicate(timeout=540)) for p in procs]
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("fresh", [True, False], ids=["fresh store", "existing store"])
-def test_the_same_command_twice_at_once_drives_one_run(tmp_path, spawn, fresh):
+@pytest.mark.parametrize(
+    "fresh, staggered",
+    [(True, False), (False, False), (True, True)],
+    ids=["fresh store", "existing store", "second while the first drives"],
+)
+def test_the_same_command_twice_at_once_drives_one_run(tmp_path, spawn, fresh, staggered):
     """A duplicate launch: one FINISHED train run and one FINISHED test run, every episode
-    logged once; a process that found the run driven by the other says so in one line."""
+    logged once; a process that found the run driven by the other says so in one line.
+
+    Launched at once, which of them meets the other's run (exit 1) or finds it finished (both
+    exit 0) is the race's; launched second while the first holds its run, the second exits 1
+    every time, so that branch is always checked."""
     db = tmp_path / "mlflow.db"
     uri = f"sqlite:///{db}"
     if not fresh:  # a store that already has the experiment and another config's run
         client = tracking.connect(uri)
         exp_id = tracking.ensure_experiment(client, "lcbench", uri)
         tracking.start_run(client, exp_id, "other", {"lcbench.stage": "train"}).finish()
-    done = _launch_twice(spawn, uri, tmp_path, "fresh" if fresh else "existing")
+    tag = ("fresh" if fresh else "existing") + ("-staggered" if staggered else "")
+    done = _launch_twice(spawn, uri, tmp_path, tag, staggered)
     for proc, _, err in done:
         assert proc.returncode in (0, 1), err[-3000:]
         if proc.returncode == 1:  # it met the other process's run: one line naming it
@@ -260,6 +297,9 @@ def test_the_same_command_twice_at_once_drives_one_run(tmp_path, spawn, fresh):
             assert len(lines) == 1, err[-3000:]
             assert "being driven by" in lines[0] or "at the same time by" in lines[0]
     assert 0 in [proc.returncode for proc, _, _ in done]
+    if staggered:
+        assert [proc.returncode for proc, _, _ in done] == [0, 1], [e[-3000:] for *_, e in done]
+        assert "being driven by" in done[1][2]
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("lcbench")
     runs = client.search_runs([exp.experiment_id], "tags.`lcbench.method` = 'dqn'")

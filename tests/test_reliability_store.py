@@ -158,19 +158,27 @@ def test_concurrent_first_runs_make_one_schema(tmp_path, spawn):
 @pytest.mark.timeout(600)
 def test_a_kill_at_any_moment_of_store_creation_leaves_a_usable_store(tmp_path, spawn):
     """SIGKILL the first run while it creates the schema (about 3 s here), at several moments:
-    the store is either not there or whole, and the next command uses it."""
+    the store is either not there or whole, and the next command uses it. Both outcomes are
+    seen: a kill as soon as the run starts comes before the store is renamed into place (it is
+    absent), one once the run has said "made" comes after (it is there)."""
     code = (
-        "import sys; from lcbench import tracking; print('go', flush=True);"
-        " tracking.prepare_store(sys.argv[1], 'lcbench'); print('made', flush=True)"
+        "import sys, time; from lcbench import tracking; print('go', flush=True);"
+        " tracking.prepare_store(sys.argv[1], 'lcbench'); print('made', flush=True);"
+        " time.sleep(120)"
     )
-    for delay in (0.0, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0):
+    outcomes = {}
+    for delay in (0.0, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0, "made"):
         db = tmp_path / f"kill-{delay}" / "mlflow.db"
         uri = f"sqlite:///{db}"
         proc = spawn([PY, "-c", code, uri], cwd=REPO, stdout=subprocess.PIPE, text=True)
         assert proc.stdout.readline().strip() == "go"
-        time.sleep(delay)
+        if delay == "made":
+            assert proc.stdout.readline().strip() == "made"
+        else:
+            time.sleep(delay)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
+        outcomes[delay] = db.exists()
         if db.exists():  # made before the kill: whole
             assert MLFLOW_TABLES <= _tables(db), delay
         tracking.prepare_store(uri, "lcbench")  # the next command
@@ -178,6 +186,7 @@ def test_a_kill_at_any_moment_of_store_creation_leaves_a_usable_store(tmp_path, 
         client = MlflowClient(tracking_uri=uri)
         assert client.get_experiment_by_name("lcbench") is not None
         assert sorted(p.name for p in db.parent.iterdir()) == ["mlflow.db"], delay
+    assert outcomes[0.0] is False and outcomes["made"] is True, outcomes
 
 
 # --- one line, exit 2, within seconds --------------------------------------------------------
