@@ -55,9 +55,9 @@ class AgentConfig:
     # bfloat16: the network's matrix products in bfloat16 (parameters, Adam and the loss stay
     # float32), an optional speed mode for CPUs with bf16 units; never the reference's
     precision: str = choice("float32", PRECISIONS)
-    # fused: the paper network's conv2 as one product over rows and torch's fused Adam, ~15%
-    # (paper learner) to ~40% (code learner) less CPU per update, other rounding: never the
-    # reference's
+    # fused: the paper network's conv2 as one product over rows and torch's fused Adam, other
+    # rounding, never the reference's; measured 1.5-1.9x faster for the code learner, not
+    # measurably faster for the paper learner over whole runs (README, Speed)
     kernels: str = choice("reference", KERNELS)
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
 

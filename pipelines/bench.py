@@ -80,8 +80,10 @@ def run(c: BenchConfig, out=print) -> None:
         ("paper", c.batched_decisions),
         ("code", c.code_decisions),
         (bench.BF16_LEARNER, c.batched_decisions),
-        ("paper_fused", c.batched_decisions),
-        ("code_fused", c.code_decisions),
+        *(
+            (fused, c.batched_decisions if base == "paper" else c.code_decisions)
+            for fused, base in bench.FUSED_LEARNERS.items()
+        ),
     )
     for name, decisions in sections:
         runs = [
@@ -103,12 +105,15 @@ def learner_configs(c: BenchConfig) -> dict[str, Config]:
     learner's matrix products in bfloat16 and both with fused kernels (reported apart),
     composed as the train entry point composes them, with the bench's env overrides."""
     out = {}
+    agents = {"paper": "dqn_paper", "code": "original_code"}
     for name, agent, extra in (
-        ("paper", "dqn_paper", []),
-        ("code", "original_code", []),
-        (bench.BF16_LEARNER, "dqn_paper", ["agent.precision=bfloat16"]),
-        ("paper_fused", "dqn_paper", ["agent.kernels=fused"]),
-        ("code_fused", "original_code", ["agent.kernels=fused"]),
+        ("paper", agents["paper"], []),
+        ("code", agents["code"], []),
+        (bench.BF16_LEARNER, agents["paper"], ["agent.precision=bfloat16"]),
+        *(
+            (fused, agents[base], ["agent.kernels=fused"])
+            for fused, base in bench.FUSED_LEARNERS.items()
+        ),
     ):
         overrides = [f"agent={agent}", f"threads={c.train_threads}", "progress=false", *extra]
         cfg = to_config(compose_config("config", overrides))
