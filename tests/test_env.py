@@ -282,6 +282,37 @@ def test_episode_video_helper_writes_a_file(tmp_path, monkeypatch):
     assert path.exists() and path.stat().st_size > 1000
 
 
+def test_gif_frames_are_the_pictures_imageio_writes(tmp_path, monkeypatch):
+    """The shared-palette GIF decodes to the rendered frames exactly, as imageio's per-frame
+    adaptive palettes do; frames with more colours than a palette go to imageio."""
+    import imageio.v2 as imageio
+
+    from lcbench.env.video import palette_frames, save_gif
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    env = LaneChangeEnv(config=SHORT, render_mode="rgb_array")
+    env.reset(seed=0)
+    frames = []
+    for action in (0, 1, 0, 2, 0):
+        env.step(action)
+        frames.append(env.render())
+    env.close()
+    frames.append(np.zeros_like(frames[0]))  # a colour the first frames may not have
+    save_gif(frames, tmp_path / "ours.gif", fps=5)
+    imageio.mimsave(tmp_path / "imageio.gif", frames, duration=200, loop=0)
+    ours = imageio.mimread(tmp_path / "ours.gif")
+    theirs = imageio.mimread(tmp_path / "imageio.gif")
+    assert len(ours) == len(theirs) == len(frames)
+    for mine, other, frame in zip(ours, theirs, frames, strict=True):
+        assert np.array_equal(mine[..., :3], frame) and np.array_equal(other[..., :3], frame)
+
+    rng = np.random.default_rng(0)
+    noisy = [rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)]  # 256 colours and more
+    assert palette_frames(noisy) is None
+    save_gif(noisy, tmp_path / "noisy.gif", fps=5)
+    assert imageio.mimread(tmp_path / "noisy.gif")[0].shape[:2] == (16, 16)
+
+
 # --------------------------------------------------------------------------- bad config
 @pytest.mark.parametrize(
     "config, key",

@@ -1,4 +1,11 @@
-"""Write a short video (GIF or MP4) of one episode rendered by highway-env."""
+"""Write a short video (GIF or MP4) of one episode rendered by highway-env.
+
+A GIF is written from palette frames built here: highway-env draws a lap in a handful of flat
+colours, so every frame maps exactly onto one shared palette by a lookup table. imageio (through
+Pillow) instead quantizes each RGB frame to its own adaptive palette, ~10 ms a frame and ~5 s of
+a 30 s test lap's ~7 s; the pictures are the same (tests/test_env.py). A lap with more colours
+than a palette holds is left to imageio.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +15,7 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
+from PIL import Image
 
 from lcbench.env.lane_change_env import LaneChangeEnv
 
@@ -49,8 +57,48 @@ def record_episode(
         obs, _, terminated, truncated, _ = env.step(policy(obs))
         done = terminated or truncated
     env.close()
-    if path.suffix.lower() == ".gif":
-        imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
-    else:
+    if path.suffix.lower() != ".gif":
         imageio.mimsave(path, frames, fps=fps)
+    else:
+        save_gif(frames, path, fps)
     return path
+
+
+def save_gif(frames: list[np.ndarray], path: str | Path, fps: int) -> None:
+    """RGB frames (H, W, 3, uint8) as a looping GIF at `fps`."""
+    images = palette_frames(frames)
+    if images is None:
+        imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
+        return
+    images[0].save(path, save_all=True, append_images=images[1:], duration=1000 / fps, loop=0)
+
+
+UNSEEN = 255  # a colour not in the palette yet; so a palette holds at most 255 colours
+
+
+def palette_frames(frames: list[np.ndarray]) -> list[Image.Image] | None:
+    """The frames as palette images sharing one palette of every colour they use, exactly;
+    None if they use more colours than a GIF palette holds."""
+    index = np.full(1 << 24, UNSEEN, dtype=np.uint8)  # 24-bit colour -> palette index
+    colours: list[int] = []
+    indexed = []
+    for frame in frames:
+        rgb = frame.astype(np.uint32)
+        packed = (rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2]
+        pixels = index[packed]
+        unseen = pixels == UNSEEN
+        if unseen.any():
+            for colour in np.unique(packed[unseen]).tolist():
+                if len(colours) == UNSEEN:
+                    return None
+                index[colour] = len(colours)
+                colours.append(colour)
+            pixels = index[packed]
+        indexed.append(pixels)
+    palette = [part for c in colours for part in (c >> 16, (c >> 8) & 255, c & 255)]
+    images = []
+    for pixels in indexed:
+        image = Image.fromarray(pixels, mode="P")
+        image.putpalette(palette)
+        images.append(image)
+    return images
