@@ -11,6 +11,8 @@ from lcbench.agents.network import (
     LaneChangeQNet,
     StackedQNet,
     _RowWindows,
+    fold_row_windows,
+    grid_windows,
     make_actor,
     network_of,
     packed,
@@ -18,6 +20,7 @@ from lcbench.agents.network import (
     row_width,
     stacked_forward,
     stacked_params,
+    unfolded_grid_windows,
     unpacked,
 )
 from lcbench.agents.policies import greedy_policy
@@ -158,6 +161,39 @@ def test_row_windows_and_their_backward_equal_autograds():
     (expected,) = torch.autograd.grad(plain, h, grad)
     (got,) = torch.autograd.grad(windows, h, grad)
     torch.testing.assert_close(got, expected)
+
+
+def _with_signed_zeros(shape: tuple[int, ...], seed: int) -> torch.Tensor:
+    """Random floats of every magnitude, a third of them +0.0 or -0.0 (ReLU's gradients)."""
+    g = torch.Generator().manual_seed(seed)
+    values = torch.randn(shape, generator=g) * 10.0 ** torch.randint(-30, 30, shape, generator=g)
+    zeros = torch.rand(shape, generator=g)
+    values[zeros < 0.15] = 0.0
+    values[(zeros >= 0.15) & (zeros < 0.3)] = -0.0
+    return values
+
+
+@pytest.mark.parametrize("n", [1, 3, 80])
+def test_the_compiled_fold_adds_as_the_shifted_adds_do_bitwise(n):
+    grad = _with_signed_zeros((n, 39, 512), n)
+    expected = fold_row_windows(grad)
+    got = _RowWindows.backward(None, grad)
+    assert got.shape == expected.shape == (n, 42, 128)
+    assert torch.equal(got.view(torch.int32), expected.view(torch.int32))  # zeros' signs too
+    strided = torch.cat([grad, grad], dim=2)[:, :, ::2]  # a non-contiguous gradient
+    assert torch.equal(_RowWindows.backward(None, strided), fold_row_windows(strided))
+
+
+@pytest.mark.parametrize("n", [1, 5, 80])
+def test_the_compiled_grid_windows_are_unfolds(n):
+    grid = _with_signed_zeros((n, 45, 3), n)
+    expected = unfolded_grid_windows(grid)
+    got = grid_windows(grid)
+    assert got.shape == (n, 42, 2, 8) and got.is_contiguous()
+    assert torch.equal(got.view(torch.int32), expected.view(torch.int32))
+    assert torch.equal(got[:, 5, 1].view(n, 4, 2), grid[:, 5:9, 1:3])  # rows 5-8, columns 1-2
+    column = _with_signed_zeros((n, 45, 6), n)[:, :, ::2]  # a non-contiguous grid
+    assert torch.equal(grid_windows(column), unfolded_grid_windows(column))
 
 
 def test_k_networks_in_one_forward_are_each_agents_own():

@@ -24,6 +24,7 @@ from torch import nn
 from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 
+from lcbench.agents import window_kernels
 from lcbench.names import KERNELS, NETWORKS, PRECISIONS
 
 GRID_SHAPE = (45, 3)
@@ -152,11 +153,45 @@ class _RowWindows(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
         n, rows, width = grad.shape
-        blocks = grad.view(n, rows, 4, width // 4)
-        out = grad.new_zeros(n, rows + 3, width // 4)
-        for k in (3, 2, 1, 0):
-            out[:, k : k + rows] += blocks[:, :, k]
+        if _compiled(grad):
+            grad = grad.contiguous()
+            out = grad.new_empty(n, rows + 3, width // 4)
+            window_kernels.fold_row_windows(grad.numpy(), out.numpy())
+            return out
+        return fold_row_windows(grad)
+
+
+def fold_row_windows(grad: torch.Tensor) -> torch.Tensor:
+    """`_RowWindows`' backward in torch ops (any device; the compiled one adds the same terms
+    in the same order)."""
+    n, rows, width = grad.shape
+    blocks = grad.view(n, rows, 4, width // 4)
+    out = grad.new_zeros(n, rows + 3, width // 4)
+    for k in (3, 2, 1, 0):
+        out[:, k : k + rows] += blocks[:, :, k]
+    return out
+
+
+def grid_windows(grid: torch.Tensor) -> torch.Tensor:
+    """The first convolution's 4 x 2 windows of (n, 45, 3) grids, (n, 42, 2, 8) contiguous."""
+    if _compiled(grid):
+        grid = grid.contiguous()
+        out = grid.new_empty(grid.shape[0], GRID_SHAPE[0] - 3, GRID_SHAPE[1] - 1, 8)
+        window_kernels.grid_windows(grid.numpy(), out.numpy())
         return out
+    return unfolded_grid_windows(grid)
+
+
+def unfolded_grid_windows(grid: torch.Tensor) -> torch.Tensor:
+    """`grid_windows` in torch ops (any device)."""
+    n = grid.shape[0]
+    windows = grid.unfold(1, 4, 1).unfold(2, 2, 1)  # n, 42, 2, 4, 2
+    return windows.reshape(n, GRID_SHAPE[0] - 3, GRID_SHAPE[1] - 1, 8)
+
+
+def _compiled(t: torch.Tensor) -> bool:
+    """Whether the compiled window kernels take `t`: float32 on the CPU, outside autograd."""
+    return t.device.type == "cpu" and t.dtype == torch.float32 and not t.requires_grad
 
 
 class _ShiftedRows(torch.autograd.Function):
@@ -264,8 +299,8 @@ def stacked_forward(
     into = grads_into or {}
     k, b = grid.shape[:2]
     rows = GRID_SHAPE[0]
-    windows = grid.reshape(k * b, *GRID_SHAPE).unfold(1, 4, 1).unfold(2, 2, 1)  # kb,42,2,4,2
-    h = F.relu(_linear(windows.reshape(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0")))
+    windows = grid_windows(grid.reshape(k * b, *GRID_SHAPE))  # kb, 42, 2, 8
+    h = F.relu(_linear(windows.view(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0")))
     if network == "keras_as_run":  # conv1's (channel, row, column) read as (row, column, channel)
         image = h.view(k * b, rows - 3, 2, 64).permute(0, 3, 1, 2)  # kb, 64, 42, 2
         windows = image.unfold(1, 4, 1).unfold(2, 2, 1)  # kb, 61, 41, 2, 4, 2
