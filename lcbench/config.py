@@ -56,8 +56,8 @@ class AgentConfig:
     # float32), an optional speed mode for CPUs with bf16 units; never the reference's
     precision: str = choice("float32", PRECISIONS)
     # fused: the paper network's conv2 as one product over rows and torch's fused Adam, other
-    # rounding, never the reference's; measured 1.5-1.9x faster for the code learner, not
-    # measurably faster for the paper learner over whole runs (README, Speed)
+    # rounding, never the reference's; measured 1.5-2x faster for the code learner, ~7.5%
+    # off the paper learner's K = 5 update round (README, Speed)
     kernels: str = choice("reference", KERNELS)
     epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
 
