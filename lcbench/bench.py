@@ -909,6 +909,103 @@ def format_kernels(results: list[BatchedThroughput], peer: PeerThroughput | None
     ]
 
 
+@dataclass
+class InterleavedRounds:
+    """One learner's update rounds with the reference and with the fused kernels, measured
+    in alternating blocks in one process: CPU ms per round of each block, by kernels."""
+
+    learner: str  # paper or code
+    agents: int
+    rounds_per_block: int
+    ms_per_round: dict[str, list[float]]  # KERNELS -> one value per block
+
+    def median(self, kernels: str) -> float:
+        return float(np.median(self.ms_per_round[kernels]))
+
+    @property
+    def ratio(self) -> float:
+        """The fused round's median over the reference round's."""
+        return self.median("fused") / self.median("reference")
+
+
+def interleaved_rounds(
+    reference,
+    fused,
+    agents: int,
+    blocks: int,
+    block_steps: int,
+    seed: int = 0,
+    learner: str = "paper",
+    threads: int = 1,
+) -> InterleavedRounds:
+    """CPU time of update rounds with the AgentConfigs `reference` and `fused` (the same
+    learner but for `kernels`), one DQNLearner of each in this process on the same memories,
+    `blocks` blocks of ~`block_steps` gradient steps each, in ABBA order. Sections of a bench
+    run minutes apart, and this machine's speed drifts by more than the fused kernels' gain
+    between them; alternating blocks puts the drift on both alike. The memories hold random
+    grids (a round's cost does not depend on the values), enough for a batch from each."""
+    import torch
+
+    from lcbench.agents.dqn import DQNLearner
+    from lcbench.agents.replay import Transitions
+    from lcbench.process import configure_process
+
+    previous_threads = torch.get_num_threads()
+    configure_process(threads)
+    learners = {
+        "reference": DQNLearner(reference, [seed + i for i in range(agents)]),
+        "fused": DQNLearner(fused, [seed + i for i in range(agents)]),
+    }
+    g = torch.Generator().manual_seed(seed)
+    everyone = list(range(agents))
+    for _ in range(4 * reference.batch_size):
+        grid = (torch.rand(agents, 45, 3, generator=g) < 0.1).float()
+        ego = torch.rand(agents, 3, generator=g)
+        batch = Transitions(
+            grid=grid,
+            ego=ego,
+            action=torch.randint(3, (agents,), generator=g),
+            reward=torch.rand(agents, generator=g),
+            next_grid=grid.roll(1, dims=1),
+            next_ego=ego,
+            terminated=torch.zeros(agents, dtype=torch.bool),
+        )
+        for one in learners.values():
+            one.store(batch, everyone)
+    rounds = max(1, block_steps // reference.updates_per_decision)
+    for one in learners.values():  # warm: first calls allocate and compile
+        for _ in range(rounds):
+            one.update(everyone)
+    times: dict[str, list[float]] = {kernels: [] for kernels in learners}
+    for block in range(blocks):
+        order = ("reference", "fused") if block % 2 == 0 else ("fused", "reference")
+        for kernels in order:
+            start = time.process_time()
+            for _ in range(rounds):
+                learners[kernels].update(everyone)
+            times[kernels].append(1e3 * (time.process_time() - start) / rounds)
+    torch.set_num_threads(previous_threads)
+    return InterleavedRounds(learner, agents, rounds, times)
+
+
+def format_interleaved(results: list[InterleavedRounds], blocks: int) -> list[str]:
+    if not results:
+        return []
+    lines = [
+        "Fused against reference kernels where the machine's drift cancels (one learner of each"
+        f" in this process on the same memories, {blocks} alternating blocks; median CPU ms of"
+        " one update round of all K agents):"
+    ]
+    for r in results:
+        lines.append(
+            f"  {r.learner} learner K={r.agents} ({r.rounds_per_block}"
+            f" round{'s' if r.rounds_per_block != 1 else ''} a block):"
+            f" reference {r.median('reference'):.2f} ms, fused {r.median('fused'):.2f} ms:"
+            f" {r.ratio:.3f}x"
+        )
+    return lines
+
+
 def format_goals(results: list[BatchedThroughput], peer: PeerThroughput | None) -> list[str]:
     """Each goal's ratio and whether it is met; a goal whose runs are missing says so."""
     rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}

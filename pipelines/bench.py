@@ -22,7 +22,10 @@ Measured in one run, printed as each part finishes:
 - the paper learner with its matrix products in bfloat16 (`agent.precision=bfloat16`), beside
   float32 at each K: an optional speed mode, reported apart (no goal counts it);
 - both learners with `agent.kernels=fused` beside their reference kernels at each K (and the
-  paper learner's beside SB3): float32 with other rounding, reported apart from the goals.
+  paper learner's beside SB3): float32 with other rounding, reported apart from the goals;
+  then the same two pairs in alternating blocks of update rounds in one process
+  (`interleaved_agents`, `interleaved_blocks`, `block_steps`), which a few percent can be read
+  from: the sections above run minutes apart, and this machine's speed drifts between them.
 Everything it measures is `lcbench.bench`. CPU time is this process's (time.process_time): on a
 shared machine the steadier figure; wall time is printed beside it.
 
@@ -97,6 +100,21 @@ def run(c: BenchConfig, out=print) -> None:
     out("\n".join(bench.format_goals(batched, peer)))
     out("\n".join(bench.format_precision(batched, native_bfloat16())))
     out("\n".join(bench.format_kernels(batched, peer)))
+    interleaved = [
+        bench.interleaved_rounds(
+            learners[base].agent,
+            learners[fused].agent,
+            k,
+            c.interleaved_blocks,
+            c.block_steps,
+            c.seed,
+            base,
+            c.train_threads,
+        )
+        for fused, base in bench.FUSED_LEARNERS.items()
+        for k in (c.interleaved_agents if c.interleaved_blocks > 0 else [])
+    ]
+    out("\n".join(bench.format_interleaved(interleaved, c.interleaved_blocks)))
 
 
 def learner_configs(c: BenchConfig) -> dict[str, Config]:

@@ -69,6 +69,11 @@ class BenchConfig:
     code_decisions: int = 8  # per agent, the code learner (agent=original_code): ~0.5 s each
     warm_decisions: int = 60  # the unmeasured warm-up lap that fills the memories
     sb3_decisions: int = 300  # SB3's DQN, after as many warm-up decisions
+    # fused against reference kernels in alternating blocks of ~block_steps gradient steps
+    # (16 rounds of the paper learner, 1 of the code learner), at each K; 0 blocks: skipped
+    interleaved_agents: list[int] = field(default_factory=lambda: [1, 5])
+    interleaved_blocks: int = 20
+    block_steps: int = 16
 
 
 @dataclass

@@ -24,6 +24,9 @@ TINY = [
     "code_decisions=2",
     "warm_decisions=40",
     "sb3_decisions=20",
+    "interleaved_agents=[1,2]",
+    "interleaved_blocks=2",
+    "block_steps=1",
 ]
 
 
@@ -70,6 +73,7 @@ def test_every_bench_section_prints(bench_text):
         "Fused kernels (agent.kernels=fused",
         "  paper_fused (paper learner):",
         "  code_fused (code learner):",
+        "Fused against reference kernels where the machine's drift cancels",
     ):
         assert expected in text, expected
     assert "nan" not in text.split("DQN training")[1]
@@ -87,6 +91,30 @@ def test_every_bench_section_prints(bench_text):
             rf"K={k}: \d+\.\d agent-decisions per CPU-second, \d+\.\d\dx float32 at K={k}",
             precision,
         )
+
+
+def test_interleaved_rounds_time_each_learner_and_k_in_alternating_blocks(bench_text):
+    block = bench_text.split("Fused against reference kernels where")[1]
+    for learner in ("paper", "code"):
+        for k in (1, 2):
+            line = re.search(rf"{learner} learner K={k} \((\d+) rounds? a block\): (.*)", block)
+            assert line, (learner, k)
+            assert line.group(1) == "1"  # block_steps=1: one round, whatever the learner
+            times = re.fullmatch(r"reference (\S+) ms, fused (\S+) ms: (\S+)x", line.group(2))
+            reference, fused, ratio = (float(v) for v in times.groups())
+            assert reference > 0 and fused > 0
+            assert ratio == pytest.approx(fused / reference, abs=2e-3)
+
+
+def test_interleaved_rounds_alternate_and_count_rounds_by_gradient_steps():
+    code = AgentConfig(network="keras_as_run", updates_per_decision=16)
+    result = bench.interleaved_rounds(code, code, 1, blocks=3, block_steps=32, learner="code")
+    assert result.rounds_per_block == 2  # 32 gradient steps of 16 per round
+    assert [len(v) for v in result.ms_per_round.values()] == [3, 3]
+    paper = AgentConfig()
+    result = bench.interleaved_rounds(paper, AgentConfig(kernels="fused"), 1, 1, 16)
+    assert result.rounds_per_block == 16
+    assert bench.format_interleaved([], 3) == []
 
 
 def test_the_sb3_peer_prints_when_installed(bench_text):
