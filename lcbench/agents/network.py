@@ -8,7 +8,9 @@ seeds in one process cheaper than K processes. Both go through `stacked_forward`
 one arithmetic path; a K = 1 module is the K = 1 case.
 
 The convolutions are matrix products over unfolded windows (valid, stride 1; tested equal to
-`nn.Conv2d`): at these sizes they beat oneDNN's convolution, and they batch over agents. With
+`nn.Conv2d`): at these sizes they beat oneDNN's convolution, and they batch over agents. On the
+CPU the windows' copies and the row windows' backward are compiled loops (`window_kernels`),
+the same values as the torch ops, which stay the path of other devices and dtypes. With
 `kernels="fused"` the paper network's conv2 is instead one product of every row of conv1's
 output with the kernel's four rows, summed shifted (`_ShiftedRows`): no 4x window copy, other
 rounding (each output sums four 128-term products instead of one 512-term one).
