@@ -947,6 +947,7 @@ def interleaved_rounds(
     import torch
 
     from lcbench.agents.dqn import DQNLearner
+    from lcbench.agents.network import GRID_SHAPE
     from lcbench.agents.replay import Transitions
     from lcbench.process import configure_process
 
@@ -959,7 +960,7 @@ def interleaved_rounds(
     g = torch.Generator().manual_seed(seed)
     everyone = list(range(agents))
     for _ in range(4 * reference.batch_size):
-        grid = (torch.rand(agents, 45, 3, generator=g) < 0.1).float()
+        grid = (torch.rand(agents, *GRID_SHAPE, generator=g) < 0.1).float()
         ego = torch.rand(agents, 3, generator=g)
         batch = Transitions(
             grid=grid,
@@ -988,9 +989,10 @@ def interleaved_rounds(
     return InterleavedRounds(learner, agents, rounds, times)
 
 
-def format_interleaved(results: list[InterleavedRounds], blocks: int) -> list[str]:
+def format_interleaved(results: list[InterleavedRounds]) -> list[str]:
     if not results:
         return []
+    blocks = len(results[0].ms_per_round["reference"])
     lines = [
         "Fused against reference kernels where the machine's drift cancels (one learner of each"
         f" in this process on the same memories, {blocks} alternating blocks; median CPU ms of"

@@ -114,7 +114,7 @@ def run(c: BenchConfig, out=print) -> None:
         for fused, base in bench.FUSED_LEARNERS.items()
         for k in (c.interleaved_agents if c.interleaved_blocks > 0 else [])
     ]
-    out("\n".join(bench.format_interleaved(interleaved, c.interleaved_blocks)))
+    out("\n".join(bench.format_interleaved(interleaved)))
 
 
 def learner_configs(c: BenchConfig) -> dict[str, Config]:

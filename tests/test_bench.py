@@ -106,7 +106,7 @@ def test_interleaved_rounds_time_each_learner_and_k_in_alternating_blocks(bench_
             assert ratio == pytest.approx(fused / reference, abs=2e-3)
 
 
-def test_interleaved_rounds_alternate_and_count_rounds_by_gradient_steps():
+def test_interleaved_rounds_count_rounds_by_gradient_steps_one_time_per_block():
     code = AgentConfig(network="keras_as_run", updates_per_decision=16)
     result = bench.interleaved_rounds(code, code, 1, blocks=3, block_steps=32, learner="code")
     assert result.rounds_per_block == 2  # 32 gradient steps of 16 per round
@@ -114,7 +114,7 @@ def test_interleaved_rounds_alternate_and_count_rounds_by_gradient_steps():
     paper = AgentConfig()
     result = bench.interleaved_rounds(paper, AgentConfig(kernels="fused"), 1, 1, 16)
     assert result.rounds_per_block == 16
-    assert bench.format_interleaved([], 3) == []
+    assert bench.format_interleaved([]) == []
 
 
 def test_the_sb3_peer_prints_when_installed(bench_text):

@@ -57,10 +57,10 @@ def record_episode(
         obs, _, terminated, truncated, _ = env.step(policy(obs))
         done = terminated or truncated
     env.close()
-    if path.suffix.lower() != ".gif":
-        imageio.mimsave(path, frames, fps=fps)
-    else:
+    if path.suffix.lower() == ".gif":
         save_gif(frames, path, fps)
+    else:
+        imageio.mimsave(path, frames, fps=fps)
     return path
 
 
