@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from lcbench.config import Config, per_seed
 from lcbench.names import LEARNING_METHODS
-from lcbench.stages import evaluate_stage, find_finished_train_run
+from lcbench.stages import evaluate_stages, find_finished_train_run
 from lcbench.tracking import run_labels
 from pipelines._common import (
     CONF_DIR,
@@ -35,7 +35,8 @@ log = logging.getLogger("lcbench")
 
 
 def evaluate(cfg: Config, choices: dict) -> dict:
-    """The test stage for each of the job's seeds, on the train run found by its hash."""
+    """The test stage of the job's seeds (their laps together), on the train runs found by their
+    hash."""
     client, experiment_id, uri = open_store(cfg)
     cfgs = per_seed(cfg)
     train_run_ids = []
@@ -50,12 +51,12 @@ def evaluate(cfg: Config, choices: dict) -> dict:
                 )
             train_run_id = run.info.run_id
         train_run_ids.append(train_run_id)
+    labels = [run_labels(c, env_name=choices.get("env") or "custom") for c in cfgs]
+    results = evaluate_stages(
+        cfgs, client, experiment_id, labels, train_run_ids, progress=cfg.progress
+    )
     tests, busy = [], []
-    for c, train_run_id in zip(cfgs, train_run_ids, strict=True):
-        labels = run_labels(c, env_name=choices.get("env") or "custom")
-        test = evaluate_stage(
-            c, client, experiment_id, labels, train_run_id=train_run_id, progress=cfg.progress
-        )
+    for c, test in zip(cfgs, results, strict=True):
         log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
         tests.append(
             {"seed": c.seed, "run_id": test.run_id, "status": test.status, "summary": test.summary}

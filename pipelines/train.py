@@ -17,7 +17,7 @@ import hydra
 from omegaconf import DictConfig
 
 from lcbench.config import Config, per_seed
-from lcbench.stages import evaluate_stage
+from lcbench.stages import evaluate_stages
 from lcbench.stages.train import train_stages
 from lcbench.tracking import run_labels
 from pipelines._common import (
@@ -35,14 +35,14 @@ log = logging.getLogger("lcbench")
 
 
 def train_and_test(cfg: Config, choices: dict) -> dict:
-    """Train the job's seeds together (each its own run), then test each trained one."""
+    """Train the job's seeds together (each its own run), then test the trained ones together."""
     client, experiment_id, uri = open_store(cfg)
     cfgs = per_seed(cfg)
     labels = [run_labels(c, env_name=choices.get("env") or "custom") for c in cfgs]
     trains = train_stages(cfgs, client, experiment_id, labels, progress=cfg.progress)
     result = {"tracking_uri": uri, "runs": []}
-    failed, statuses, summaries = [], [], []
-    for c, label, train in zip(cfgs, labels, trains, strict=True):
+    failed, statuses, summaries, tested = [], [], [], []
+    for k, (c, train) in enumerate(zip(cfgs, trains, strict=True)):
         entry = {"seed": c.seed, "train": {"run_id": train.run_id, "status": train.status}}
         result["runs"].append(entry)
         statuses.append(train.status)
@@ -56,16 +56,24 @@ def train_and_test(cfg: Config, choices: dict) -> dict:
         elif train.status == "not_started":  # driven elsewhere, or no usable checkpoint
             failed.append(f"seed {c.seed}: {train.reason}")
             continue
-        if cfg.train.test_after:
-            test = evaluate_stage(
-                c, client, experiment_id, label, train_run_id=train.run_id, progress=cfg.progress
-            )
+        tested.append(k)
+    if cfg.train.test_after and tested:  # the trained seeds' test laps, driven together
+        tests = evaluate_stages(
+            [cfgs[k] for k in tested],
+            client,
+            experiment_id,
+            [labels[k] for k in tested],
+            [trains[k].run_id for k in tested],
+            progress=cfg.progress,
+        )
+        for k, test in zip(tested, tests, strict=True):
+            entry = result["runs"][k]
             entry["test"] = {"run_id": test.run_id, "status": test.status, "summary": test.summary}
             statuses.append(test.status)
             summaries.append(test.summary)
             log.info("test run %s %s: %s", test.run_id, test.status, json.dumps(test.summary))
             if test.status == "not_started":
-                failed.append(f"seed {c.seed}: test {test.reason}")
+                failed.append(f"seed {cfgs[k].seed}: test {test.reason}")
     if failed:
         raise RunFailed("; ".join(failed) + " (see the log above for why)")
     result["point"] = point_result(statuses, summaries)

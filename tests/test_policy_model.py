@@ -16,12 +16,13 @@ import yaml
 
 from lcbench import tracking
 from lcbench.agents.network import make_actor
-from lcbench.agents.policies import greedy_policy
+from lcbench.agents.policies import GreedyLaps, greedy_policy, q_network
 from lcbench.config import Config
 from lcbench.env import LaneChangeEnv
 from lcbench.names import POLICY_MODEL, REGISTERED_MODEL, TEST_SUMMARIES
 from lcbench.stages import evaluate_stage, load_greedy_policy, train_stage
 from lcbench.stages import train as train_module
+from lcbench.stages.policy import q_network_state_of
 from lcbench.stages.policy_model import SIGNATURE, find_policy_model, log_policy_model
 from lcbench.stages.register import register_policy
 
@@ -140,6 +141,43 @@ def test_both_networks_are_served_alike(trained, fluent_uri):
     batch = observations(12)
     actions = pyfunc.predict(batch).tolist()
     assert actions == one_by_one(greedy_policy(state), batch) and len(set(actions)) > 1
+
+
+@pytest.mark.parametrize("kind", ["paper", "keras_as_run"])
+def test_the_test_stages_joint_forward_is_each_served_models_bit_for_bit(trained, kind):
+    """GreedyLaps (K laps, one forward of K networks) against each MLflow Model alone: the same
+    Q-values bit for bit and the served actions, whichever laps share the pass or sit out."""
+    uri, client, exp_id, _, _ = trained
+    states, served, run_ids = [], [], []
+    for seed in range(3):
+        run = tracking.start_run(client, exp_id, f"{kind}-{seed}", {})
+        torch.manual_seed(seed)
+        states.append(make_actor(network=kind).state_dict())
+        log_policy_model(client, run.run_id, states[-1])
+        run.finish()
+        served.append(load_greedy_policy(run.run_id, uri))
+        run_ids.append(run.run_id)
+    joint = GreedyLaps([q_network_state_of(client, r) for r in run_ids])  # as the stage loads
+    batch = mixed(12) if kind == "paper" else observations(12)
+    grids, egos = batch["grid"], batch["ego"]
+    n = len(grids)
+    for i in range(n):
+        lap_obs = [{"grid": grids[(i + k) % n], "ego": egos[(i + k) % n]} for k in range(3)]
+        lap_obs[i % 3] = None if i % 4 == 0 else lap_obs[i % 3]  # a lap that is done
+        actions = joint(lap_obs)
+        for k, obs in enumerate(lap_obs):
+            assert actions[k] == (None if obs is None else served[k](obs))
+        grid = torch.from_numpy(np.stack([grids[(i + k) % n] for k in range(3)]))[:, None]
+        ego = torch.from_numpy(np.stack([egos[(i + k) % n] for k in range(3)]))[:, None]
+        with torch.no_grad():
+            q = joint.net(grid, ego)
+            for k in range(3):
+                alone = q_network(states[k])(grid[k], ego[k])
+                assert torch.equal(q[k], alone)
+    answered = [
+        served[k]({"grid": g, "ego": e}) for k in range(3) for g, e in zip(grids, egos, strict=True)
+    ]
+    assert len(set(answered)) > 1
 
 
 def test_a_run_with_only_the_state_dict_falls_back_to_it_in_one_line(trained, caplog):

@@ -5,13 +5,19 @@ from __future__ import annotations
 import logging
 
 import pytest
+import torch
 
 from lcbench import semantics, tracking
 from lcbench.agents import network
-from lcbench.config import Config
+from lcbench.agents.evaluate import run_episodes
+from lcbench.agents.policies import BASELINES
+from lcbench.config import Config, env_under_test
 from lcbench.names import GIT_COMMIT_TAG
-from lcbench.stages import train_stage
+from lcbench.stages import evaluate_stage, evaluate_stages, train_stage
+from lcbench.stages.policy import policy_factory
+from lcbench.stages.policy_model import log_policy_model
 from lcbench.stages.train import train_stages
+from lcbench.tracking import run as run_module
 
 
 @pytest.fixture
@@ -109,3 +115,106 @@ def test_sumo_seeds_trained_one_after_another_say_it_once(store, monkeypatch, ca
     assert [r.status for r in results] == ["finished", "finished"]
     lines = [r.getMessage() for r in caplog.records if "bfloat16 units" in r.getMessage()]
     assert lines == [network.precision_warning("bfloat16", "cpu")]
+
+
+def steering_state(seed: int) -> dict:
+    """A paper network that steers by its ego vector, so its greedy actions change along a lap
+    (a fresh network answers one action on the env's observations): keep at 0.5 + seed / 10,
+    right while a lane to the right exists (ego[2]), left when slow (3 (0.85 - speed))."""
+    net = network.LaneChangeQNet()
+    ego = network.CONV_OUT  # the ego vector's first column in head.0
+    with torch.no_grad():
+        for param in net.parameters():
+            param.zero_()
+        head = dict(net.head.named_parameters())
+        head["0.weight"][0, ego + 2], head["0.weight"][1, ego], head["0.bias"][1] = 1, -3, 2.55
+        head["2.weight"][0, 0], head["2.weight"][1, 1] = 1, 1
+        head["4.weight"][1, 0], head["4.weight"][2, 1], head["4.bias"][0] = 1, 1, 0.5 + seed / 10
+    return network.make_actor(net).state_dict()
+
+
+def trained_runs(client, exp_id, cfgs) -> list[str]:
+    """Finished train runs of `cfgs`, each with a steering policy as its MLflow Model."""
+    ids = []
+    for cfg in cfgs:
+        tags = tracking.run_tags(cfg, tracking.run_labels(cfg), "train")
+        run = tracking.start_run(client, exp_id, f"train-{cfg.seed}", tags)
+        log_policy_model(client, run.run_id, steering_state(cfg.seed))
+        run.finish()
+        ids.append(run.run_id)
+    return ids
+
+
+def seeds_of(method: str, seeds=(0, 1, 2), episodes: int = 3) -> list[Config]:
+    out = []
+    for seed in seeds:
+        cfg = small(method)
+        cfg.env.lap_length_m, cfg.seed, cfg.test.episodes = 400.0, seed, episodes
+        out.append(cfg)
+    return out
+
+
+def test_the_seeds_of_a_job_test_together_each_as_it_tests_alone(store):
+    """One traffic core and one forward pass for the K seeds' test laps; each seed's records are
+    its served model's laps alone, its run its own; found again, all are skipped."""
+    client, exp_id = store
+    cfgs = seeds_of("dqn")
+    ids = trained_runs(client, exp_id, cfgs)
+    labels = [tracking.run_labels(c) for c in cfgs]
+    tests = evaluate_stages(cfgs, client, exp_id, labels, ids, progress=False)
+    alone = [
+        run_episodes(env_under_test(c), policy_factory(c, client, i), c.seed, 3, False)
+        for c, i in zip(cfgs, ids, strict=True)
+    ]
+    assert [t.status for t in tests] == ["finished"] * 3
+    assert [t.records for t in tests] == alone
+    lengths = {r["decisions"] for records in alone for r in records}
+    changes = [r["lane_changes"] for records in alone for r in records]
+    assert len(lengths) > 3 and 0 < min(changes) < max(changes)  # laps end apart; policies act
+    for cfg, test, train_id in zip(cfgs, tests, ids, strict=True):
+        run = client.get_run(test.run_id)
+        assert run.info.status == "FINISHED" and run.data.tags["lcbench.train_run_id"] == train_id
+        assert run.data.tags["lcbench.config_hash"] == tracking.config_hash(cfg, "test")
+        assert run.data.metrics["test/mean_lane_changes"] == test.summary["test/mean_lane_changes"]
+    again = evaluate_stages(cfgs, client, exp_id, labels, ids, progress=False)
+    assert [(t.status, t.run_id) for t in again] == [("skipped", t.run_id) for t in tests]
+
+
+def test_a_seed_already_tested_is_skipped_and_the_others_test_together(store):
+    client, exp_id = store
+    cfgs = seeds_of("dqn", episodes=2)
+    ids = trained_runs(client, exp_id, cfgs)
+    labels = [tracking.run_labels(c) for c in cfgs]
+    first = evaluate_stage(cfgs[1], client, exp_id, labels[1], ids[1], progress=False)
+    tests = evaluate_stages(cfgs, client, exp_id, labels, ids, progress=False)
+    assert [t.status for t in tests] == ["finished", "skipped", "finished"]
+    assert tests[1].run_id == first.run_id
+    for k in (0, 2):
+        make = policy_factory(cfgs[k], client, ids[k])
+        assert tests[k].records == run_episodes(cfgs[k].env, make, cfgs[k].seed, 2, False)
+
+
+def test_a_baselines_seeds_test_together_each_as_alone(store):
+    client, exp_id = store
+    cfgs = seeds_of("mobil", seeds=(0, 1), episodes=2)
+    labels = [tracking.run_labels(c) for c in cfgs]
+    tests = evaluate_stages(cfgs, client, exp_id, labels, [None, None], progress=False)
+    for cfg, test in zip(cfgs, tests, strict=True):
+        assert test.records == run_episodes(cfg.env, BASELINES["mobil"], cfg.seed, 2, False)
+    assert tests[0].records != tests[1].records
+
+
+def test_new_runs_started_together_wait_once_for_rivals(store, monkeypatch):
+    client, exp_id = store
+    waits = []
+    monkeypatch.setattr(run_module.time, "sleep", waits.append)
+    cfgs = seeds_of("dqn")
+    specs = [
+        (f"s{c.seed}", tracking.run_tags(c, tracking.run_labels(c), "train"), {"x": str(c.seed)})
+        for c in cfgs
+    ]
+    runs = tracking.start_owned_runs(client, exp_id, specs)
+    assert len(waits) == 1 and all(isinstance(r, tracking.Run) for r in runs)
+    assert len({r.run_id for r in runs}) == 3
+    for run in runs:
+        run.finish()

@@ -14,12 +14,13 @@ import torch
 from highway_env.vehicle.behavior import IDMVehicle
 from tensordict import TensorDict
 
-from lcbench.agents.network import make_actor, network_of
+from lcbench.agents.network import GRID_SHAPE, LaneChangeQNet, StackedQNet, make_actor, network_of
 from lcbench.env import KEEP, LEFT, RIGHT, idm
 from lcbench.env.ego import MPH
 
 Policy = Callable[[dict], int]
 BatchPolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (grid, ego) batches -> actions
+LapsPolicy = Callable[[list], list]  # each lap's observation (None: it is done) -> its action
 HELD_UP_LOOKAHEAD_M = 56.0  # the paper's "car ahead" horizon: rows 0..27 of the grid
 
 
@@ -43,6 +44,50 @@ def greedy_policy(q_network_state: dict) -> Policy:
     """The greedy policy for one observation: `greedy_actions` on a batch of one."""
     act = greedy_actions(q_network_state)
     return lambda obs: int(act(obs["grid"][None], obs["ego"][None])[0])
+
+
+def q_network(q_network_state: dict) -> LaneChangeQNet:
+    """The network of a QValueActor's state dict (a checkpoint's, an MLflow Model's)."""
+    net = LaneChangeQNet(network_of(q_network_state))
+    make_actor(net).load_state_dict(q_network_state)
+    return net
+
+
+class GreedyLaps:
+    """The greedy policies of K trained networks driving K laps: one forward pass over all K
+    networks (`StackedQNet`), each on its own lap's observation, as the training loop acts.
+    Each agent's Q-values are bit for bit the ones its network gives alone on a batch of one
+    (the MLflow Model's, tested), so a lap drives the same whichever laps share the pass; a
+    lap that is done acts on zeros and its action is dropped."""
+
+    def __init__(self, q_network_states: list[dict]) -> None:
+        nets = [q_network(state) for state in q_network_states]
+        if len({net.network for net in nets}) > 1:
+            raise ValueError("the laps' networks are not all of one kind")
+        self.net = StackedQNet.from_nets(nets, requires_grad=False)
+
+    @torch.no_grad()
+    def __call__(self, observations: list) -> list:
+        idle = np.zeros(GRID_SHAPE, np.float32), np.zeros(3, np.float32)
+        seen = [(o["grid"], o["ego"]) if o is not None else idle for o in observations]
+        grid = torch.from_numpy(np.stack([g for g, _ in seen]))[:, None]
+        ego = torch.from_numpy(np.stack([e for _, e in seen]))[:, None]
+        greedy = self.net(grid, ego).argmax(-1).flatten().tolist()
+        return [None if o is None else a for o, a in zip(observations, greedy, strict=True)]
+
+
+def each_lap(make_policy: Callable[[object], Policy]) -> Callable[[list], LapsPolicy]:
+    """K laps driven by one policy each, `make_policy(env)` of the lap's env (the baselines
+    read the scene from their env)."""
+
+    def build(envs: list) -> LapsPolicy:
+        policies = [make_policy(env) for env in envs]
+        return lambda observations: [
+            None if o is None else policy(o)
+            for policy, o in zip(policies, observations, strict=True)
+        ]
+
+    return build
 
 
 def keep_lane(obs=None) -> int:

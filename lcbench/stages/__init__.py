@@ -7,12 +7,13 @@ is the only layer that knows both the agents and MLflow.
 
 from lcbench.stages.common import StageResult
 from lcbench.stages.policy import load_greedy_policy, policy_factory
-from lcbench.stages.test import evaluate_stage
+from lcbench.stages.test import evaluate_stage, evaluate_stages
 from lcbench.stages.train import find_finished_train_run, train_stage
 
 __all__ = [
     "StageResult",
     "evaluate_stage",
+    "evaluate_stages",
     "find_finished_train_run",
     "load_greedy_policy",
     "policy_factory",

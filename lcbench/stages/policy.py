@@ -12,7 +12,14 @@ from collections.abc import Callable
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
-from lcbench.agents.policies import BASELINES, Policy, greedy_policy
+from lcbench.agents.policies import (
+    BASELINES,
+    GreedyLaps,
+    LapsPolicy,
+    Policy,
+    each_lap,
+    greedy_policy,
+)
 from lcbench.config import Config
 from lcbench.names import LEARNING_METHODS, POLICY_MODEL, Q_NETWORK_ARTIFACT
 from lcbench.stages.policy_model import load_policy_model
@@ -27,17 +34,21 @@ def load_greedy_policy(run_id: str, tracking_uri: str | None = None) -> Policy:
     return greedy_policy_of(client, run_id)
 
 
+def _without_model(run_id: str) -> None:
+    log.info(
+        "train run %s has no MLflow Model %r (trained before lcbench logged one): using its %s",
+        run_id,
+        POLICY_MODEL,
+        Q_NETWORK_ARTIFACT,
+    )
+
+
 def greedy_policy_of(client: MlflowClient, run_id: str) -> Policy:
     """The train run's MLflow Model on one observation. A run trained before lcbench logged the
     model has only its state dict: that is used instead, and said in one line."""
     model = load_policy_model(client, run_id)
     if model is None:
-        log.info(
-            "train run %s has no MLflow Model %r (trained before lcbench logged one): using its %s",
-            run_id,
-            POLICY_MODEL,
-            Q_NETWORK_ARTIFACT,
-        )
+        _without_model(run_id)
         return greedy_policy(tracking.load_q_network(client, run_id))
 
     def act(obs: dict) -> int:
@@ -57,10 +68,54 @@ def method_policy(
     """`policy_factory` by the method's name (and the seed its refusal names)."""
     if name not in LEARNING_METHODS:
         return BASELINES[name]
+    _require(train_run_id, name, seed)
+    policy = greedy_policy_of(client, train_run_id)
+    return lambda env: policy
+
+
+def _require(train_run_id: str | None, name: str, seed: int) -> None:
     if train_run_id is None:
         raise tracking.TrackingError(
             f"no finished train run for method={name} seed={seed} with this config;"
             " run pipelines.train first or set test.train_run_id"
         )
-    policy = greedy_policy_of(client, train_run_id)
-    return lambda env: policy
+
+
+def q_network_state_of(client: MlflowClient, run_id: str) -> dict:
+    """The Q-network state dict of the train run's MLflow Model (as its loader reads it), or of
+    its checkpointed network when it has no model (said in one line)."""
+    model = load_policy_model(client, run_id)
+    if model is None:
+        _without_model(run_id)
+        return tracking.load_q_network(client, run_id)
+    return model.get_raw_model()
+
+
+class LapsPolicies:
+    """The policies of test laps of the seeds of one method (`cfgs` differ in the seed only),
+    loaded up front (a missing train run or model fails before any test run starts)."""
+
+    def __init__(
+        self, cfgs: list[Config], client: MlflowClient, train_run_ids: list[str | None]
+    ) -> None:
+        self.method = cfgs[0].method.name
+        self.states: list[dict] = []
+        if self.method in LEARNING_METHODS:
+            for cfg, train_run_id in zip(cfgs, train_run_ids, strict=True):
+                _require(train_run_id, self.method, cfg.seed)
+                self.states.append(q_network_state_of(client, train_run_id))
+
+    def joint(self, seeds: list[int]) -> Callable[[list], LapsPolicy]:
+        """The policy of the laps of the seeds at these indices driven together: one forward
+        pass of all their networks (`GreedyLaps`), or a baseline's, each lap its own."""
+        if self.method not in LEARNING_METHODS:
+            return each_lap(BASELINES[self.method])
+        states = [self.states[k] for k in seeds]
+        return lambda envs: GreedyLaps(states)
+
+    def alone(self, seed: int) -> PolicyFactory:
+        """The policy of the seed at this index on one lap (its video)."""
+        if self.method not in LEARNING_METHODS:
+            return BASELINES[self.method]
+        policy = greedy_policy(self.states[seed])
+        return lambda env: policy

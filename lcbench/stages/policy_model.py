@@ -52,7 +52,13 @@ class GreedyPolicyModel:
 
     def __init__(self, q_network_state: dict) -> None:
         self.network = network_of(q_network_state)
+        self.q_network_state = q_network_state
         self._act = greedy_actions(q_network_state)
+
+    def get_raw_model(self) -> dict:
+        """The Q-network's state dict (`PyFuncModel.get_raw_model()`): what the test stage
+        stacks to drive several laps in one forward pass."""
+        return self.q_network_state
 
     def predict(self, model_input: dict, params: dict | None = None) -> np.ndarray:
         grid = np.asarray(model_input["grid"], dtype=np.float32)

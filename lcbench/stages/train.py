@@ -26,6 +26,7 @@ from lcbench.stages.common import StageResult, close_on_error, note_reuse
 from lcbench.stages.policy_model import log_policy_model
 
 log = logging.getLogger(__name__)
+NEW = "new"  # `_open`'s word for a seed whose run is still to be started
 
 
 def find_finished_train_run(client: MlflowClient, experiment_id: str, cfg: Config):
@@ -38,17 +39,31 @@ def _not_started(run_id: str, cfg: Config, reason: str) -> StageResult:
     return StageResult(run_id, "not_started", reason=reason)
 
 
+def _start_all(cfgs: list[Config], client: MlflowClient, experiment_id: str, labels: list[dict]):
+    """New runs owned by this process (their episodes all still to log), started together (one
+    wait for rivals, `tracking.start_owned_runs`), each a run or a StageResult."""
+    specs = [
+        (
+            tracking.run_name(label, "train"),
+            tracking.run_tags(cfg, label, "train"),
+            tracking.identity_tags(cfg, "train"),
+        )
+        for cfg, label in zip(cfgs, labels, strict=True)
+    ]
+    out = []
+    for cfg, run in zip(cfgs, tracking.start_owned_runs(client, experiment_id, specs), strict=True):
+        if isinstance(run, str):  # another process started the same run at the same moment
+            out.append(_not_started(None, cfg, run))
+            continue
+        run.log_config(dataclasses.asdict(cfg))
+        run.logged = set()
+        out.append(run)
+    return out
+
+
 def _start(cfg: Config, client: MlflowClient, experiment_id: str, labels: dict):
     """A new run owned by this process (its episodes all still to log), or a StageResult."""
-    identity = tracking.identity_tags(cfg, "train")
-    tags = tracking.run_tags(cfg, labels, "train")
-    name = tracking.run_name(labels, "train")
-    run = tracking.start_owned_run(client, experiment_id, name, tags, identity)
-    if isinstance(run, str):  # another process started the same run at the same moment
-        return _not_started(None, cfg, run), None
-    run.log_config(dataclasses.asdict(cfg))
-    run.logged = set()
-    return run, None
+    return _start_all([cfg], client, experiment_id, [labels])[0], None
 
 
 def _checkpoint_note(run: tracking.Run) -> str:
@@ -57,9 +72,10 @@ def _checkpoint_note(run: tracking.Run) -> str:
 
 
 def _open(cfg: Config, client: MlflowClient, experiment_id: str, labels: dict):
-    """(StageResult if the run is done or driven elsewhere, else (run, checkpoint or None))
-    for one seed. The run is held by this process (a lease, lcbench.tracking.lease) and
-    `run.logged` holds the episodes already logged, which are never logged again."""
+    """(StageResult if the run is done or driven elsewhere, NEW if it is still to start, else
+    (run, checkpoint or None)) for one seed, as its first item. The run is held by this process
+    (a lease, lcbench.tracking.lease) and `run.logged` holds the episodes already logged, which
+    are never logged again."""
     existing = tracking.find_run(client, experiment_id, tracking.identity_tags(cfg, "train"))
     if existing is not None and existing.info.status == "FINISHED":
         if cfg.tracking.skip_finished:
@@ -67,7 +83,7 @@ def _open(cfg: Config, client: MlflowClient, experiment_id: str, labels: dict):
             return StageResult(existing.info.run_id, "skipped"), None
         existing = None
     if existing is None:
-        return _start(cfg, client, experiment_id, labels)
+        return NEW, None  # started with the job's other new runs (`_start_all`)
     run = tracking.claim_run(client, existing)
     if isinstance(run, str):  # a live process drives it: never two drivers of one run
         return _not_started(existing.info.run_id, cfg, run), None
@@ -156,13 +172,19 @@ def train_stages(
     configure_process(cfgs[0].threads)
     results: list[StageResult | None] = [None] * len(cfgs)
     todo, runs, resumes = [], [], []
-    for i, (cfg, label) in enumerate(zip(cfgs, labels, strict=True)):
-        opened, checkpoint = _open(cfg, client, experiment_id, label)
-        if isinstance(opened, StageResult):
-            results[i] = opened
+    opened = [
+        _open(cfg, client, experiment_id, label) for cfg, label in zip(cfgs, labels, strict=True)
+    ]
+    new = [i for i, (run, _) in enumerate(opened) if run is NEW]
+    started = _start_all([cfgs[i] for i in new], client, experiment_id, [labels[i] for i in new])
+    for i, run in zip(new, started, strict=True):
+        opened[i] = run, None
+    for i, (run, checkpoint) in enumerate(opened):
+        if isinstance(run, StageResult):
+            results[i] = run
         else:
             todo.append(i)
-            runs.append(opened)
+            runs.append(run)
             resumes.append(checkpoint)
     if not todo:
         return results

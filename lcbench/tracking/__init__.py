@@ -26,6 +26,7 @@ from lcbench.tracking.run import (
     read_q_network,
     resume_run,
     start_owned_run,
+    start_owned_runs,
     start_run,
 )
 from lcbench.tracking.store import (
@@ -76,6 +77,7 @@ __all__ = [
     "run_tags",
     "semantics_of",
     "start_owned_run",
+    "start_owned_runs",
     "start_run",
     "unreachable_reason",
 ]

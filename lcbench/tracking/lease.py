@@ -216,10 +216,12 @@ def claim_existing(client: MlflowClient, run) -> Lease | str:
     return lease.start()
 
 
-def claim_new(client: MlflowClient, experiment_id: str, identity: dict[str, str], run_id: str):
-    """For a run just created with `owner_tags()`: a Lease if it is the earliest RUNNING run of
-    its identity with a live owner; else it is deleted and the reason (the winner) returned."""
-    time.sleep(settle())
+def claim_settled(
+    client: MlflowClient, experiment_id: str, identity: dict[str, str], run_id: str
+) -> Lease | str:
+    """For a run created with `owner_tags()` at least `settle()` seconds ago (time for a rival's
+    run of the same identity to show): a Lease if it is the earliest RUNNING run of its
+    identity with a live owner; else it is deleted and the reason (the winner) returned."""
     query = f"{tag_filter(identity)} and attributes.status = 'RUNNING'"
     runs = retry(client.search_runs, [experiment_id], filter_string=query, max_results=200)
     rivals = [

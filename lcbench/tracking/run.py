@@ -21,8 +21,9 @@ from lcbench.tracking.lease import (
     RESTARTED_BY_TAG,
     Lease,
     claim_existing,
-    claim_new,
+    claim_settled,
     owner_tags,
+    settle,
     tag_filter,
 )
 from lcbench.tracking.store import TrackingError, TrackingLost, retry
@@ -213,11 +214,26 @@ def start_owned_run(
 ) -> Run | str:
     """A new run owned by this process, or the one-line reason why not: another process
     started the same run (same `identity`) at the same moment and won (ours is deleted)."""
-    run = retry(client.create_run, experiment_id, tags={**tags, **owner_tags()}, run_name=name)
-    claim = claim_new(client, experiment_id, identity, run.info.run_id)
-    if isinstance(claim, str):
-        return claim
-    return Run(client, run.info.run_id, claim)
+    return start_owned_runs(client, experiment_id, [(name, tags, identity)])[0]
+
+
+def start_owned_runs(
+    client: MlflowClient, experiment_id: str, specs: list[tuple[str, dict, dict]]
+) -> list[Run | str]:
+    """`start_owned_run` for several runs (name, tags, identity) at once: all are created, then
+    one wait lets rivals' runs show before each is claimed (not one wait per run)."""
+    if not specs:
+        return []
+    created = [
+        retry(client.create_run, experiment_id, tags={**tags, **owner_tags()}, run_name=name)
+        for name, tags, _ in specs
+    ]
+    time.sleep(settle())
+    out: list[Run | str] = []
+    for run, (_, _, identity) in zip(created, specs, strict=True):
+        claim = claim_settled(client, experiment_id, identity, run.info.run_id)
+        out.append(claim if isinstance(claim, str) else Run(client, run.info.run_id, claim))
+    return out
 
 
 def claim_run(client: MlflowClient, run) -> Run | str:
