@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ from lcbench.agents.evaluate import run_episodes
 from lcbench.agents.policies import BASELINES
 from lcbench.config import Config, env_under_test
 from lcbench.names import GIT_COMMIT_TAG
+from lcbench.report.data import _test_cost
 from lcbench.stages import evaluate_stage, evaluate_stages, train_stage
 from lcbench.stages.policy import policy_factory
 from lcbench.stages.policy_model import log_policy_model
@@ -161,7 +163,9 @@ def test_the_seeds_of_a_job_test_together_each_as_it_tests_alone(store):
     cfgs = seeds_of("dqn")
     ids = trained_runs(client, exp_id, cfgs)
     labels = [tracking.run_labels(c) for c in cfgs]
+    spent = time.process_time()
     tests = evaluate_stages(cfgs, client, exp_id, labels, ids, progress=False)
+    spent = time.process_time() - spent
     alone = [
         run_episodes(env_under_test(c), policy_factory(c, client, i), c.seed, 3, False)
         for c, i in zip(cfgs, ids, strict=True)
@@ -176,6 +180,10 @@ def test_the_seeds_of_a_job_test_together_each_as_it_tests_alone(store):
         assert run.info.status == "FINISHED" and run.data.tags["lcbench.train_run_id"] == train_id
         assert run.data.tags["lcbench.config_hash"] == tracking.config_hash(cfg, "test")
         assert run.data.metrics["test/mean_lane_changes"] == test.summary["test/mean_lane_changes"]
+    # each run's cost is its share of the laps and its own logging: together, the stage's
+    costs = [_test_cost(client.get_run(t.run_id)) for t in tests]
+    assert all(c["run_s"] > 0 and c["perf/cpu_seconds"] > 0 for c in costs)
+    assert sum(c["perf/cpu_seconds"] for c in costs) <= spent
     again = evaluate_stages(cfgs, client, exp_id, labels, ids, progress=False)
     assert [(t.status, t.run_id) for t in again] == [("skipped", t.run_id) for t in tests]
 

@@ -1,9 +1,10 @@
 """Where the runs' time went: per experiment and stage, read from what the runs logged.
 
 A training run logs its own cost (`perf/seconds` of its training loop, and the shares of it
-spent updating the network, simulating, acting and storing, ...); a test run's cost is
-its duration. The sums are CPU-bound single-core work: a sweep running J jobs in parallel takes
-about sum / J of wall time when the machine has J free cores.
+spent updating the network, simulating, acting and storing, ...); a test run's cost is its
+share of the laps its job's seeds drove together plus its own logging (or, logged before test
+runs logged it, its duration). The sums are CPU-bound single-core work: a sweep running J jobs
+in parallel takes about sum / J of wall time when the machine has J free cores.
 """
 
 from __future__ import annotations
@@ -34,8 +35,10 @@ def compute_table(runs: pd.DataFrame) -> pd.DataFrame:
             "total_min": seconds / 60,
             "per_run_min": seconds / 60 / len(timed) if len(timed) else None,
         }
+        cpu = timed[f"{PERF_PREFIX}cpu_seconds"] if f"{PERF_PREFIX}cpu_seconds" in timed else None
+        if cpu is not None and cpu.notna().any():
+            row["cpu_min"] = float(cpu.sum()) / 60
         if stage == "train" and seconds:
-            row["cpu_min"] = float(timed[f"{PERF_PREFIX}cpu_seconds"].sum()) / 60
             row["decisions_per_run"] = float(timed[f"{PERF_PREFIX}decisions"].mean())
             row["decisions_per_s"] = float(timed[f"{PERF_PREFIX}decisions"].sum()) / seconds
             for k in PERF_SHARES:
@@ -78,7 +81,9 @@ INTRO = (
     "Read from MLflow: a training run's time is its training loop (`perf/seconds`, summed over "
     "its segments when it was resumed; a segment that was killed logged nothing and is not "
     "counted), split into the shares it logged; its CPU time is below its run time when other "
-    "work shared the cores. A test run's time is its duration. The runs are single-core work, "
+    "work shared the cores. A test run's time is its share of the test laps its job's seeds "
+    "drove together and its own logging and video (`perf/seconds`; a run from before test runs "
+    "logged it: its duration). The runs are single-core work, "
     "so a sweep with J parallel jobs takes about the summed CPU time / J of wall time on J free "
     "cores, and more when other work shares them."
 )

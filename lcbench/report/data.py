@@ -189,7 +189,15 @@ def _train_cost(client: MlflowClient, run) -> dict:
 
 
 def _test_cost(run) -> dict:
-    """A test run has no perf metrics: its cost is its duration, start to end."""
+    """A test run's cost: its share of the laps driven with its job's other seeds and its own
+    logging (`perf/seconds`, `perf/cpu_seconds`); a run logged before test runs logged them ran
+    its laps alone: its duration, start to end."""
+    metrics = run.data.metrics
+    if f"{PERF_PREFIX}seconds" in metrics:
+        return {
+            "run_s": metrics[f"{PERF_PREFIX}seconds"],
+            f"{PERF_PREFIX}cpu_seconds": metrics.get(f"{PERF_PREFIX}cpu_seconds"),
+        }
     end, start = run.info.end_time, run.info.start_time
     return {"run_s": (end - start) / 1000 if end and start else None}
 

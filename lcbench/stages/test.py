@@ -18,10 +18,11 @@ from lcbench import tracking
 from lcbench.agents.evaluate import run_laps, summarize
 from lcbench.config import Config, env_under_test, transfer_core
 from lcbench.env.laps import episode_seed, joint_laps, make_laps
-from lcbench.names import EPISODE_METRICS, TAGS, TEST_LAP_ARTIFACT, TEST_SUMMARIES
+from lcbench.names import EPISODE_METRICS, PERF_PREFIX, TAGS, TEST_LAP_ARTIFACT, TEST_SUMMARIES
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse
 from lcbench.stages.policy import LapsPolicies, PolicyFactory
+from lcbench.timing import Stopwatch
 
 log = logging.getLogger(__name__)
 
@@ -113,11 +114,14 @@ def evaluate_stages(
         for k, run in zip(driven, runs, strict=True):
             run.log_config(dataclasses.asdict(cfgs[todo[k]]))
         seeds = [cfgs[todo[k]].seed for k in driven]
-        laps = make_laps(env_under_test(cfgs[0]), seeds, "test")
-        try:
-            laps_records = run_laps(laps, policies.joint(driven), cfgs[0].test.episodes, progress)
-        finally:
-            laps.close()
+        watch = Stopwatch()
+        with watch("laps"):
+            laps = make_laps(env_under_test(cfgs[0]), seeds, "test")
+            try:
+                policy = policies.joint(driven)
+                laps_records = run_laps(laps, policy, cfgs[0].test.episodes, progress)
+            finally:
+                laps.close()
     except BaseException as exc:
         for run in runs:
             close_on_error(run, exc)
@@ -126,12 +130,14 @@ def evaluate_stages(
     for k, run, records in zip(driven, runs, laps_records, strict=True):
         cfg = cfgs[todo[k]]
         try:
-            run.check_lease()  # taken over meanwhile: its new owner logs the episodes
-            run.log_episodes(records, "test", EPISODE_METRICS["test"])
-            summary = summarize(records)
-            run.log_summary(summary)
-            if cfg.test.video:
-                log_test_lap(cfg, run, policies.alone(k))
+            with watch(run.run_id):
+                run.check_lease()  # taken over meanwhile: its new owner logs the episodes
+                run.log_episodes(records, "test", EPISODE_METRICS["test"])
+                summary = summarize(records)
+                run.log_summary(summary)
+                if cfg.test.video:
+                    log_test_lap(cfg, run, policies.alone(k))
+            run.log_summary(_cost(watch, run.run_id, len(runs)))
         except Exception as exc:  # the other seeds' runs are still logged
             close_on_error(run, exc)
             first_error = first_error or exc
@@ -145,6 +151,15 @@ def evaluate_stages(
     if first_error is not None:
         raise first_error
     return results
+
+
+def _cost(watch: Stopwatch, run_id: str, laps: int) -> dict[str, float]:
+    """A test run's cost (`perf/seconds`, `perf/cpu_seconds`): its share of the laps driven
+    together and its own logging and video, so the runs' costs add up to the stage's."""
+    return {
+        f"{PERF_PREFIX}seconds": watch.wall["laps"] / laps + watch.wall[run_id],
+        f"{PERF_PREFIX}cpu_seconds": watch.cpu["laps"] / laps + watch.cpu[run_id],
+    }
 
 
 def evaluate_stage(
