@@ -55,7 +55,8 @@ def q_network(q_network_state: dict) -> LaneChangeQNet:
 
 class GreedyLaps:
     """The greedy policies of K trained networks driving K laps: one forward pass over all K
-    networks (`StackedQNet`), each on its own lap's observation, as the training loop acts.
+    networks (`StackedQNet`), each on its own lap's observation, as the training loop acts
+    (TorchRL's QValueActor, which `greedy_actions` uses, holds one network).
     Each agent's Q-values are bit for bit the ones its network gives alone on a batch of one
     (the MLflow Model's, tested), so a lap drives the same whichever laps share the pass; a
     lap that is done acts on zeros and its action is dropped."""

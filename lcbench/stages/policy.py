@@ -1,7 +1,10 @@
 """A method's policy for a test lap: a baseline, or the greedy policy of a train run in MLflow.
 
 A train run's policy is loaded the one way every stage uses: its MLflow Model (`runs:/<id>/policy`,
-lcbench.stages.policy_model), so a test lap acts as the served model answers.
+lcbench.stages.policy_model). `greedy_policy_of` acts through the model's predict (anatomy's
+replays, `load_greedy_policy`); the test stage acts on the models' weights, the laps of all its
+seeds in one forward pass (`LapsPolicies`), with each model's Q-values bit for bit (tested), so
+a test lap acts as the served model answers.
 """
 
 from __future__ import annotations
