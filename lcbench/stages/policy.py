@@ -108,17 +108,17 @@ class LapsPolicies:
                 _require(train_run_id, self.method, cfg.seed)
                 self.states.append(q_network_state_of(client, train_run_id))
 
-    def joint(self, seeds: list[int]) -> Callable[[list], LapsPolicy]:
+    def joint(self, indices: list[int]) -> Callable[[list], LapsPolicy]:
         """The policy of the laps of the seeds at these indices driven together: one forward
         pass of all their networks (`GreedyLaps`), or a baseline's, each lap its own."""
         if self.method not in LEARNING_METHODS:
             return each_lap(BASELINES[self.method])
-        states = [self.states[k] for k in seeds]
+        states = [self.states[k] for k in indices]
         return lambda envs: GreedyLaps(states)
 
-    def alone(self, seed: int) -> PolicyFactory:
+    def alone(self, index: int) -> PolicyFactory:
         """The policy of the seed at this index on one lap (its video)."""
         if self.method not in LEARNING_METHODS:
             return BASELINES[self.method]
-        policy = greedy_policy(self.states[seed])
+        policy = greedy_policy(self.states[index])
         return lambda env: policy

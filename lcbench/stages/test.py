@@ -127,7 +127,7 @@ def evaluate_stages(
             close_on_error(run, exc)
         raise
     first_error: BaseException | None = None
-    for k, run, records in zip(driven, runs, laps_records, strict=True):
+    for n, (k, run, records) in enumerate(zip(driven, runs, laps_records, strict=True)):
         cfg = cfgs[todo[k]]
         try:
             with watch(run.run_id):
@@ -143,7 +143,7 @@ def evaluate_stages(
             first_error = first_error or exc
             continue
         except BaseException as exc:  # interrupted: no more logging
-            for rest in runs[runs.index(run) :]:
+            for rest in runs[n:]:
                 close_on_error(rest, exc)
             raise
         run.finish()
