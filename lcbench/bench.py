@@ -489,9 +489,7 @@ def learner_tensor_bytes(learner) -> int:
     counts, and the memories (preallocated at `memory_size`, so this is a whole run's)."""
     tensors = [learner.online.flat, learner.target.flat]
     tensors += [learner.adam.exp_avg, learner.adam.exp_avg_sq, learner.adam.steps]
-    for name in learner.memory.names:
-        tensors += list(learner.memory.data[name].values())
-        tensors += [learner.memory.count[name], learner.memory.cursor[name]]
+    tensors.append(learner.memory.memories)
     return sum(t.numel() * t.element_size() for t in tensors)
 
 

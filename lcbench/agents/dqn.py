@@ -37,7 +37,7 @@ from tqdm import tqdm
 from lcbench.agents.epsilon import Epsilon
 from lcbench.agents.network import LaneChangeQNet, StackedQNet, make_actor, packed, unpacked
 from lcbench.agents.optim import StackedAdam
-from lcbench.agents.replay import StackedMemory, Transitions
+from lcbench.agents.replay import ROW_DTYPE, StackedMemory, Transitions
 from lcbench.config import AgentConfig, Config
 from lcbench.env.laps import make_laps
 from lcbench.names import EPISODE_INFO
@@ -110,7 +110,17 @@ class DQNLearner:
 
     def store(self, transitions: Transitions, agents: list[int]) -> None:
         """Store each agent's row of `transitions` (on the learner's device)."""
-        self.memory.add(transitions, torch.tensor(agents, dtype=torch.int64, device=self.device))
+        self.memory.add(transitions, agents)
+        self._stored(agents)
+
+    def store_rows(self, rows: np.ndarray, agents: list[int]) -> None:
+        """`store` of the K transitions as numpy records (`ROW_DTYPE`): the training loop's,
+        built from the laps' observations with no torch call per field."""
+        packed = torch.from_numpy(rows.view(np.uint8).reshape(len(rows), -1)).to(self.device)
+        self.memory.add_rows(packed, rows["action"].tolist(), agents)
+        self._stored(agents)
+
+    def _stored(self, agents: list[int]) -> None:
         for agent in agents:
             self.decisions[agent] += 1
 
@@ -342,7 +352,7 @@ def train_dqn(
             with watch("memory"):
                 now = [a for a in range(k_agents) if active[a]]
                 next_obs = [s[0] if s is not None else blank for s in steps]
-                learner.store(_transitions(grid, ego, actions, steps, next_obs, device), now)
+                learner.store_rows(_rows(seen, actions, steps, next_obs), now)
                 drawn = learner.draw(now)
             with watch("update"):
                 step_losses = learner.learn(drawn, episode)
@@ -401,22 +411,17 @@ def train_dqn(
     return learner, records, timings
 
 
-def _transitions(grid, ego, actions, steps, next_obs, device: torch.device) -> Transitions:
-    return Transitions(
-        grid=grid,
-        ego=ego,
-        action=torch.tensor(
-            [a if a is not None else 0 for a in actions], dtype=torch.int64, device=device
-        ),
-        reward=torch.tensor(
-            [s[1] if s is not None else 0.0 for s in steps], dtype=torch.float32, device=device
-        ),
-        next_grid=torch.from_numpy(np.stack([o["grid"] for o in next_obs])).to(device),
-        next_ego=torch.from_numpy(np.stack([o["ego"] for o in next_obs])).to(device),
-        terminated=torch.tensor(
-            [bool(s[2]) if s is not None else False for s in steps], device=device
-        ),
-    )
+def _rows(obs, actions, steps, next_obs) -> np.ndarray:
+    """The K transitions of a decision as memory rows (an agent sitting out: zeros)."""
+    rows = np.zeros(len(actions), ROW_DTYPE)
+    rows["grid"] = [o["grid"] for o in obs]
+    rows["ego"] = [o["ego"] for o in obs]
+    rows["action"] = [a if a is not None else 0 for a in actions]
+    rows["reward"] = [s[1] if s is not None else 0.0 for s in steps]
+    rows["next_grid"] = [o["grid"] for o in next_obs]
+    rows["next_ego"] = [o["ego"] for o in next_obs]
+    rows["terminated"] = [bool(s[2]) if s is not None else False for s in steps]
+    return rows
 
 
 def _stop(agent, active, on_done, learner: DQNLearner, episode: int, value: float) -> None:
