@@ -12,6 +12,7 @@ prints.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -527,9 +528,10 @@ def batched_training(
     A warm-up lap first fills every agent's memories (its updates switched off by a batch no
     memory can hold, so it costs only the simulation); the measured lap resumes from its
     checkpoints through train_dqn's own resume, so every measured decision has its round of
-    updates, as nearly all of a 35,000-decision run's do. The lap is shortened to the
-    decisions asked for; the measured call checkpoints once at its end (built and saved to
-    memory, as the train stage's checkpoint is before its upload)."""
+    updates, as nearly all of a 35,000-decision run's do, and explores at the peer's rate
+    (`peer_epsilon`). The lap is shortened to the decisions asked for; the measured call
+    checkpoints once at its end (built and saved to memory, as the train stage's checkpoint is
+    before its upload)."""
     import copy
     import io
 
@@ -554,6 +556,7 @@ def batched_training(
         progress=False,
     )
     measured = copy.deepcopy(base)
+    measured.agent = _held_epsilon(measured.agent, peer_epsilon(base))
     measured.env.lap_length_m = max(50.0, decisions * METRES_PER_DECISION)
     measured.train.episodes = measured.train.checkpoint_every = 2  # the warm lap + this one
     watch = Stopwatch()
@@ -667,6 +670,25 @@ def mean_epsilon(cfg, decisions: int) -> float:
     return sum(epsilon_report(n, e.start, e.decay, e.floor) for n in range(decisions)) / decisions
 
 
+def peer_epsilon(cfg) -> float:
+    """The exploration rate both lcbench's measured laps and SB3's are held at: a paper run's
+    mean. Explored decisions are random lane changes, which lengthen a decision's simulation
+    (a change lasts until the ego is settled), so two trainers compared at different rates
+    would not do the same work: at the schedule's ε ≈ 1 of a run's first laps lcbench drove
+    ~10% more simulation steps per decision than SB3 at 0.2 (2026-12-24)."""
+    return mean_epsilon(cfg, sum(PAPER_RUN_DECISIONS) // 2)
+
+
+def _held_epsilon(agent, epsilon: float):
+    """The agent config with exploration held at `epsilon` (the report's schedule, no decay)."""
+    import dataclasses
+
+    from lcbench.config import EpsilonConfig
+
+    held = EpsilonConfig(schedule="report", start=epsilon, decay=1.0, floor=epsilon)
+    return dataclasses.replace(agent, epsilon=held)
+
+
 @dataclass
 class PeerThroughput:
     """Stable-Baselines3's DQN on the same env and network: its `learn` timed after a warm-up."""
@@ -756,7 +778,7 @@ def sb3_throughput(
     configure_process(base.threads)
     lap = max(50.0, (warm_decisions + decisions) * METRES_PER_DECISION)
     env = Timed(gym.make(ENV_ID, config={**base.env.as_dict(), "lap_length_m": lap}))
-    agent, epsilon = base.agent, mean_epsilon(base, sum(PAPER_RUN_DECISIONS) // 2)
+    agent, epsilon = base.agent, peer_epsilon(base)
     model = DQN(
         LaneChangePolicy,
         env,
@@ -825,6 +847,74 @@ def format_peer(peer: PeerThroughput | None) -> list[str]:
         "  not the same: SB3's loss is Huber with gradients clipped at norm 10 (lcbench: squared"
         " error, no clipping), one uniform memory (lcbench: two, half of each batch from each)",
     ]
+
+
+@dataclass
+class PeerRounds:
+    """SB3 and lcbench's paper learner at each K, measured in alternating rounds: each round's
+    agent-decisions per CPU-second by key ("sb3", or (learner, K) as in `GOALS`)."""
+
+    rates: list[dict]
+
+    def ratios(self, top, bottom) -> list[float]:
+        return [r[top] / r[bottom] for r in self.rates]
+
+    def ratio(self, top, bottom) -> float:
+        """The median over rounds of each round's ratio."""
+        return float(np.median(self.ratios(top, bottom)))
+
+
+def peer_rounds(
+    base,
+    rounds: int,
+    agents: Sequence[int],
+    decisions: int,
+    sb3_decisions: int,
+    seed: int = 0,
+    warm_decisions: int = WARM_DECISIONS,
+) -> PeerRounds | None:
+    """`rounds` rounds of SB3's DQN (`sb3_throughput`) and lcbench's paper learner at each K of
+    `agents` (`batched_training`), in ABBA order; None where SB3 is not installed. Run once
+    each, minutes apart, their ratio moves with this machine's drift (the peer's rate ranged
+    63-105 decisions per CPU-second over three benches of 2026-12-24, more than lcbench's);
+    within a round both meet the same machine, so the median of the rounds' ratios is the
+    figure the goals use."""
+    try:
+        _import_sb3()
+    except ImportError:
+        return None
+    keys = ["sb3", *(("paper", k) for k in agents)]
+    out = []
+    for index in range(rounds):
+        rates = {}
+        for key in keys if index % 2 == 0 else keys[::-1]:
+            if key == "sb3":
+                rates[key] = sb3_throughput(base, sb3_decisions, seed, warm_decisions)
+                rates[key] = rates[key].decisions_per_cpu_s
+            else:
+                run = batched_training(base, key[1], decisions, seed, "paper", warm_decisions)
+                rates[key] = run.decisions_per_cpu_s
+        out.append(rates)
+    return PeerRounds(out)
+
+
+def format_peer_rounds(result: PeerRounds | None) -> list[str]:
+    if result is None or not result.rates:
+        return []
+    ks = [key[1] for key in result.rates[0] if key != "sb3"]
+    lines = [
+        f"SB3 and lcbench in {len(result.rates)} alternating rounds (agent-decisions per"
+        " CPU-second; the goals below use the median of the rounds' ratios):"
+    ]
+    for index, rates in enumerate(result.rates):
+        ours = ", ".join(f"K={k} {rates[('paper', k)]:.1f}" for k in ks)
+        lines.append(f"  round {index + 1}: SB3 {rates['sb3']:.1f}, {ours}")
+    for k in ks:
+        each = ", ".join(f"{x:.2f}" for x in result.ratios(("paper", k), "sb3"))
+        lines.append(
+            f"  K={k} over SB3: median {result.ratio(('paper', k), 'sb3'):.2f}x (rounds: {each})"
+        )
+    return lines
 
 
 # (what, numerator, denominator, goal): issue 11, by agent-decisions per CPU-second. Its "2.5x
@@ -1006,18 +1096,28 @@ def format_interleaved(results: list[InterleavedRounds]) -> list[str]:
     return lines
 
 
-def format_goals(results: list[BatchedThroughput], peer: PeerThroughput | None) -> list[str]:
-    """Each goal's ratio and whether it is met; a goal whose runs are missing says so."""
+def format_goals(
+    results: list[BatchedThroughput],
+    peer: PeerThroughput | None,
+    rounds: PeerRounds | None = None,
+) -> list[str]:
+    """Each goal's ratio and whether it is met; a goal whose runs are missing says so. A goal
+    against SB3 takes the median of the alternating `rounds` where they measured it."""
     rates = {(r.learner, r.agents): r.decisions_per_cpu_s for r in results}
     if peer is not None:
         rates["sb3"] = peer.decisions_per_cpu_s
+    paired = set(rounds.rates[0]) if rounds is not None and rounds.rates else set()
     lines = ["Goals (issue 11), by agent-decisions per CPU-second:"]
     for what, top, bottom, goal in GOALS:
         wanted = "" if goal is None else f"goal >= {goal}x"
-        if top not in rates or bottom not in rates:
+        if bottom == "sb3" and {top, bottom} <= paired:
+            ratio = rounds.ratio(top, bottom)
+            what = f"{what} (median of {len(rounds.rates)} rounds)"
+        elif top not in rates or bottom not in rates:
             lines.append(f"  {what}: not measured" + (f" ({wanted})" if wanted else ""))
             continue
-        ratio = rates[top] / rates[bottom]
+        else:
+            ratio = rates[top] / rates[bottom]
         if goal is None:
             lines.append(f"  {what}: {ratio:.2f}x")
             continue

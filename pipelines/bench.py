@@ -11,14 +11,19 @@ Measured in one run, printed as each part finishes:
   process for each K of `batched_agents` (1 is today's single-seed path), with the paper
   learner (agent defaults; `batched_decisions` per agent) and the published code's
   (agent=original_code: 16 single-transition steps per decision, the Keras network; slow, so
-  `code_decisions` per agent), each after an unmeasured warm-up lap that fills the memories:
-  agent-decisions per CPU-second, CPU shares by part (simulation, acting, memory, update,
-  checkpoint, other), one agent's update round against its FLOP bound, and memory per K (the
-  learner's tensors, linear in K, and the process's RSS);
+  `code_decisions` per agent), each after an unmeasured warm-up lap that fills the memories,
+  exploring at the peer's held rate (a paper run's mean ε, as SB3 below): agent-decisions
+  per CPU-second, CPU shares by part (simulation, acting, memory, update, checkpoint, other),
+  one agent's update round against its FLOP bound, and memory per K (the learner's tensors,
+  linear in K, and the process's RSS);
 - the peer: Stable-Baselines3's DQN with lcbench's network on the same env and
   hyperparameters (`sb3_decisions`), timed the same way; one line saying it is skipped where
   stable_baselines3 is not installed (it is in the dev extra);
-- the ratios against issue 11's goals, each met or not;
+- SB3 and lcbench's paper learner at each K of `peer_agents` again, in `peer_rounds`
+  alternating rounds (both explore at the same held rate, a paper run's mean, so they drive
+  alike): the ratio of sections run minutes apart moves with the machine's drift, the median
+  of the rounds' ratios much less;
+- the ratios against issue 11's goals, each met or not (those against SB3 from the rounds);
 - the paper learner with its matrix products in bfloat16 (`agent.precision=bfloat16`), beside
   float32 at each K: an optional speed mode, reported apart (no goal counts it);
 - both learners with `agent.kernels=fused` beside their reference kernels at each K (and the
@@ -97,7 +102,17 @@ def run(c: BenchConfig, out=print) -> None:
         batched += runs
     peer = bench.sb3_throughput(learners["paper"], c.sb3_decisions, c.seed, c.warm_decisions)
     out("\n".join(bench.format_peer(peer)))
-    out("\n".join(bench.format_goals(batched, peer)))
+    rounds = bench.peer_rounds(
+        learners["paper"],
+        c.peer_rounds,
+        c.peer_agents,
+        c.batched_decisions,
+        c.sb3_decisions,
+        c.seed,
+        c.warm_decisions,
+    )
+    out("\n".join(bench.format_peer_rounds(rounds)))
+    out("\n".join(bench.format_goals(batched, peer, rounds)))
     out("\n".join(bench.format_precision(batched, native_bfloat16())))
     out("\n".join(bench.format_kernels(batched, peer)))
     interleaved = [

@@ -69,6 +69,8 @@ class BenchConfig:
     code_decisions: int = 8  # per agent, the code learner (agent=original_code): ~0.5 s each
     warm_decisions: int = 60  # the unmeasured warm-up lap that fills the memories
     sb3_decisions: int = 300  # SB3's DQN, after as many warm-up decisions
+    peer_rounds: int = 5  # SB3 and lcbench alternated this many times for the goals; 0: skipped
+    peer_agents: list[int] = field(default_factory=lambda: [1, 5])  # the K of those rounds
     # fused against reference kernels in alternating blocks of ~block_steps gradient steps
     # (16 rounds of the paper learner, 1 of the code learner), at each K; 0 blocks: skipped
     interleaved_agents: list[int] = field(default_factory=lambda: [1, 5])

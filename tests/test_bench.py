@@ -27,6 +27,8 @@ TINY = [
     "interleaved_agents=[1,2]",
     "interleaved_blocks=2",
     "block_steps=1",
+    "peer_rounds=2",
+    "peer_agents=[1,2]",
 ]
 
 
@@ -62,7 +64,7 @@ def test_every_bench_section_prints(bench_text):
         "code learner (keras_as_run network; per decision 16 gradient steps of 1 transition",
         "CPU ms per agent-decision by part, K=1 -> K=2:",
         "Goals (issue 11), by agent-decisions per CPU-second:",
-        "K=1 paper learner over SB3:",
+        "K=1 paper learner over SB3",
         "K=5 paper learner over K=1 (batching's own gain): not measured\n",
         "K=5 paper learner over SB3: not measured (goal >= 2.5x)",
         "paper_bf16 learner (paper network, bfloat16 matrix products; per decision 1 gradient",
@@ -123,7 +125,38 @@ def test_the_sb3_peer_prints_when_installed(bench_text):
     assert f"({PARAMETERS:,} parameters)" in peer  # lcbench's network, SB3's head an identity
     assert re.search(r"\d+\.\d decisions per CPU-second", peer)
     assert "simulation" in peer and "training step" in peer
-    assert re.search(r"K=1 paper learner over SB3: \d+\.\d\dx \(goal >= 1.3x\): (not )?met", peer)
+    goal = r"K=1 paper learner over SB3 \(median of 2 rounds\): (\d+\.\d\d)x \(goal >= 1.3x\)"
+    assert re.search(goal + ": (not )?met", peer)
+
+
+def test_sb3_and_lcbench_alternate_in_rounds_and_the_goals_take_their_median(bench_text):
+    pytest.importorskip("stable_baselines3")
+    block = bench_text.split("SB3 and lcbench in 2 alternating rounds")[1].split("Goals")[0]
+    rounds = re.findall(r"round (\d): SB3 (\S+), K=1 (\S+), K=2 (\S+)", block)
+    assert [r[0] for r in rounds] == ["1", "2"]
+    ratios = [float(k1.rstrip(",")) / float(sb3.rstrip(",")) for _, sb3, k1, _ in rounds]
+    median = re.search(r"K=1 over SB3: median (\S+)x \(rounds: (\S+), (\S+)\)", block)
+    assert [float(median.group(i)) for i in (2, 3)] == pytest.approx(ratios, abs=0.01)
+    assert float(median.group(1)) == pytest.approx(sum(ratios) / 2, abs=0.01)
+    goal = re.search(r"K=1 paper learner over SB3 \(median of 2 rounds\): (\S+)x", bench_text)
+    assert goal.group(1) == median.group(1)
+
+
+def test_the_measured_laps_explore_at_the_peers_held_rate():
+    import dataclasses
+
+    from lcbench.agents.epsilon import Epsilon
+    from lcbench.config import validate
+
+    cfg = bench_pipeline.learner_configs(bench_pipeline.load_config([]))["code"]  # staged
+    rate = bench.peer_epsilon(cfg)
+    assert 0.1 < rate < 0.4  # a paper run's mean, ~0.2
+    held = bench._held_epsilon(cfg.agent, rate)
+    validate(dataclasses.replace(cfg, agent=held))
+    epsilon = Epsilon(held.epsilon)
+    for episode in range(300):
+        epsilon.after_round(episode)
+    assert epsilon.current() == rate
 
 
 def test_memory_grows_linearly_in_k(bench_text):
@@ -169,6 +202,13 @@ def test_goals_say_met_or_not_met():
     assert "K=5 paper learner over K=1 (batching's own gain): 5.00x\n" in lines
     assert "K=5 paper learner over SB3: 10.00x (goal >= 2.5x): met" in lines
     assert "K=5 code learner over K=1: 1.25x (goal >= 4.0x): not met" in lines
+    rounds = bench.PeerRounds(
+        [{"sb3": 100.0, ("paper", 1): r, ("paper", 5): 3 * r} for r in (100.0, 120.0, 200.0)]
+    )
+    lines = "\n".join(bench.format_goals(results, peer, rounds))
+    assert "K=1 paper learner over SB3 (median of 3 rounds): 1.20x (goal >= 1.3x): not met" in lines
+    assert "K=5 paper learner over SB3 (median of 3 rounds): 3.60x (goal >= 2.5x): met" in lines
+    assert "K=5 paper learner over K=1 (batching's own gain): 5.00x\n" in lines  # not rounds'
 
 
 def test_flop_count_of_the_paper_network():
