@@ -131,6 +131,17 @@ class EgoVehicle(ControlledVehicle):
         """A plain kinematic copy (highway-env's trajectory history uses it)."""
         return Vehicle.create_from(vehicle)
 
+    @property
+    def x(self) -> float:
+        """position[0]: what the env reads every simulation step (a core whose state is
+        arrays reads it without building the position array)."""
+        return float(self.position[0])
+
+    @property
+    def y(self) -> float:
+        """position[1], as `x`."""
+        return float(self.position[1])
+
     def band(self) -> int:
         """The lane band that holds the ego's centre (0 = leftmost)."""
         return lane_band(self.position[1], self.lane_width, self.lanes_count)

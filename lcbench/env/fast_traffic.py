@@ -768,6 +768,14 @@ class ArrayEgo(EgoVehicle):
     def position(self) -> np.ndarray:
         return np.array([self._core.x[self._row], self._core.y[self._row]])
 
+    @property
+    def x(self) -> float:
+        return float(self._core.x[self._row])
+
+    @property
+    def y(self) -> float:
+        return float(self._core.y[self._row])
+
     @position.setter
     def position(self, value) -> None:
         self._core.x[self._row], self._core.y[self._row] = value

@@ -348,7 +348,7 @@ class LaneChangeEnv(AbstractEnv):
         if events.traffic_collision_x:
             period.chain += chain_collisions(
                 events.traffic_collision_x,
-                float(ego.position[0]),
+                ego.x,
                 self.time - self.last_change_time,
                 tuple(p.chain_zone_m),
                 p.chain_window_s,
@@ -359,7 +359,7 @@ class LaneChangeEnv(AbstractEnv):
             return True
         if self._lap_over():
             return True
-        settled = abs(ego.position[1] - period.target_y) < p.settle_offset_m
+        settled = abs(ego.y - period.target_y) < p.settle_offset_m
         return (period.steps >= period.min_steps and settled) or period.steps >= period.max_steps
 
     def _end_period(self) -> None:
@@ -435,7 +435,7 @@ class LaneChangeEnv(AbstractEnv):
     # ------------------------------------------------------------------ state and info
     @property
     def distance(self) -> float:
-        return float(self.vehicle.position[0]) - self.start_x
+        return self.vehicle.x - self.start_x
 
     def _info(self, obs, action) -> dict:
         t, outcome = self.totals, self.outcome

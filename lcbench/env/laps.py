@@ -83,11 +83,13 @@ class FastLapsEnv(LoopedLaps):
             self.envs[k]._begin_period(actions[k])
         running = np.zeros(len(self.envs), dtype=bool)
         running[playing] = True
-        while running.any():
+        driving = playing  # the laps still in their decision period, as a list (cheaper)
+        while driving:
             events = self.core.step(running, self.dt)
-            for k in np.flatnonzero(running).tolist():
-                if self.envs[k]._after_sim_step(events[k]):
-                    running[k] = False
+            over = [k for k in driving if self.envs[k]._after_sim_step(events[k])]
+            if over:
+                running[over] = False
+                driving = [k for k in driving if running[k]]
         results: list[Step | None] = [None] * len(self.envs)
         for k in playing:
             self.envs[k]._end_period()
