@@ -225,3 +225,50 @@ def test_a_round_of_16_single_transition_steps_is_the_published_codes_replay():
             learner.online.to_net(0).state_dict()[name], value, rtol=1e-4, atol=1e-6
         )
     assert learner.updates == [16] and learner.target_counter == [1]
+
+
+def act_with_the_forward_always(learner: DQNLearner, grid, ego, eps):
+    """`DQNLearner.act` as it was (commit 42ca94d): the forward pass first, every time."""
+    greedy = learner.online(grid.unsqueeze(1), ego.unsqueeze(1)).argmax(-1).flatten().tolist()
+    actions = []
+    for agent, epsilon in enumerate(eps):
+        if epsilon is None:
+            actions.append(None)
+            continue
+        g = learner.explore_rng[agent]
+        explore = float(torch.rand((), generator=g)) < epsilon
+        random_action = int(torch.randint(3, (), generator=g))
+        actions.append(random_action if explore else greedy[agent])
+    return actions
+
+
+def test_acting_skips_the_forward_pass_only_when_every_agent_explores(monkeypatch):
+    """The same actions and random streams as the forward-first act, at every ε and with an
+    agent sitting out; the forward runs exactly when some acting agent acts greedily."""
+    k = 3
+    now, before = (
+        DQNLearner(AgentConfig(), list(range(k))),
+        DQNLearner(AgentConfig(), list(range(k))),
+    )
+    calls = []
+    counted = type(now.online).__call__
+    monkeypatch.setattr(type(now.online), "__call__", lambda *a: calls.append(1) or counted(*a))
+    g = torch.Generator().manual_seed(0)
+    skipped = 0
+    for i in range(300):
+        grid, ego = torch.rand(k, 45, 3, generator=g) * 2 - 1, torch.rand(k, 3, generator=g)
+        eps = [(0.0, 0.5, 1.0)[(i + a) % 3] if (i + a) % 5 else None for a in range(k)]
+        eps = [1.0, None, 1.0] if i % 7 == 0 else eps  # every acting agent explores
+        calls.clear()
+        actions = now.act(grid, ego, eps)
+        forward_ran = bool(calls)
+        assert actions == act_with_the_forward_always(before, grid, ego, eps), i
+        acting = [e for e in eps if e is not None]
+        if all(e == 1.0 for e in acting):
+            assert not forward_ran  # every acting agent explores for sure
+        if 0.0 in acting:
+            assert forward_ran  # one acts greedily for sure
+        skipped += not forward_ran
+    assert 300 // 7 <= skipped < 300
+    for a in range(k):
+        assert torch.equal(now.explore_rng[a].get_state(), before.explore_rng[a].get_state())

@@ -95,18 +95,20 @@ class DQNLearner:
     def act(self, grid: torch.Tensor, ego: torch.Tensor, eps: list[float | None]):
         """epsilon-greedy actions (one per agent; None where eps is None) from one forward
         pass over every agent's network, each on its own observation grid[k], ego[k] (on the
-        learner's device)."""
-        greedy = self.online(grid.unsqueeze(1), ego.unsqueeze(1)).argmax(-1).flatten().tolist()
-        actions: list[int | None] = []
+        learner's device). Each agent's draws come first and the pass draws nothing, so it is
+        skipped when every acting agent explores (a fifth of a paper run's decisions at K = 1)."""
+        explored: dict[int, int | None] = {}
         for agent, epsilon in enumerate(eps):
             if epsilon is None:
-                actions.append(None)
                 continue
             g = self.explore_rng[agent]
             explore = float(torch.rand((), generator=g)) < epsilon
             random_action = int(torch.randint(3, (), generator=g))
-            actions.append(random_action if explore else greedy[agent])
-        return actions
+            explored[agent] = random_action if explore else None
+        if None in explored.values():
+            greedy = self.online(grid.unsqueeze(1), ego.unsqueeze(1)).argmax(-1).flatten().tolist()
+            explored = {a: greedy[a] if r is None else r for a, r in explored.items()}
+        return [explored.get(agent) for agent in range(len(eps))]
 
     def store(self, transitions: Transitions, agents: list[int]) -> None:
         """Store each agent's row of `transitions` (on the learner's device)."""
