@@ -136,11 +136,9 @@ class DQNLearner:
     def draw(self, agents: list[int]) -> tuple[torch.Tensor, Transitions | None]:
         """Which of `agents` update this round (their memories hold a batch) and their batch
         (None if none does); the first half of `update`, timed apart as memory work."""
-        ready = self.memory.ready()
-        mask = torch.zeros(len(self), dtype=torch.bool, device=self.device)
-        mask[agents] = True
-        ready &= mask
-        if not ready.any():
+        flags = self.memory.ready_flags(agents)
+        ready = torch.tensor(flags, dtype=torch.bool, device=self.device)
+        if not any(flags):
             return ready, None
         return ready, self.memory.sample(ready, self.replay_rng)
 

@@ -129,10 +129,18 @@ class StackedMemory:
             self.cursor[name][k] = (at + 1) % self.size
             self.count[name][k] = min(self.count[name][k] + 1, self.size)
 
-    def ready(self) -> torch.Tensor:
-        """(K,) True for the agents whose every memory holds its share of a batch."""
-        ok = [all(self.count[n][k] >= self.per for n in self.names) for k in range(self.agents)]
-        return torch.tensor(ok, dtype=torch.bool, device=self.device)
+    def ready(self, agents: list[int] | None = None) -> torch.Tensor:
+        """(K,) True for the agents (of `agents`; None: all) whose every memory holds its share
+        of a batch."""
+        return torch.tensor(self.ready_flags(agents), dtype=torch.bool, device=self.device)
+
+    def ready_flags(self, agents: list[int] | None = None) -> list[bool]:
+        """`ready` as a list."""
+        asked = range(self.agents) if agents is None else set(agents)
+        return [
+            k in asked and all(self.count[n][k] >= self.per for n in self.names)
+            for k in range(self.agents)
+        ]
 
     def sample(self, ready: torch.Tensor, generators: list[torch.Generator]) -> Transitions:
         """A batch (K, batch) per agent: each ready agent draws, with its own generator,
