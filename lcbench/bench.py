@@ -2,7 +2,8 @@
 per traffic core, and stock `highway-v0` with the same lanes, vehicle count and simulation
 frequency, side by side. Training throughput: a short train stage (`training_throughput`), K
 seeds trained together by `train_dqn` with either learner (`batched_training`), and the peer,
-Stable-Baselines3's DQN with the same network on the same env (`sb3_throughput`, optional).
+Stable-Baselines3's DQN with the same network on the same env (`sb3_throughput`, optional),
+alternated with lcbench in rounds for the goals (`peer_rounds`), both exploring at one held rate.
 
 Every function here is importable and returns plain numbers, so a section can be added next to
 these without touching them; the `format_*` functions give the lines `python -m pipelines.bench`
