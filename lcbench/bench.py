@@ -877,7 +877,7 @@ def peer_rounds(
     """`rounds` rounds of SB3's DQN (`sb3_throughput`) and lcbench's paper learner at each K of
     `agents` (`batched_training`), in ABBA order; None where SB3 is not installed. Run once
     each, minutes apart, their ratio moves with this machine's drift (the peer's rate ranged
-    63-105 decisions per CPU-second over three benches of 2026-12-24, more than lcbench's);
+    63-120 decisions per CPU-second over five benches of 2026-12-24, more than lcbench's);
     within a round both meet the same machine, so the median of the rounds' ratios is the
     figure the goals use."""
     try:
@@ -890,11 +890,10 @@ def peer_rounds(
         rates = {}
         for key in keys if index % 2 == 0 else keys[::-1]:
             if key == "sb3":
-                rates[key] = sb3_throughput(base, sb3_decisions, seed, warm_decisions)
-                rates[key] = rates[key].decisions_per_cpu_s
+                run = sb3_throughput(base, sb3_decisions, seed, warm_decisions)
             else:
                 run = batched_training(base, key[1], decisions, seed, "paper", warm_decisions)
-                rates[key] = run.decisions_per_cpu_s
+            rates[key] = run.decisions_per_cpu_s
         out.append(rates)
     return PeerRounds(out)
 

@@ -139,7 +139,7 @@ class PaperGrid:
         snap = env.traffic.snapshot()
         ego = env.vehicle
         env.observation = obs_grid.encode(
-            float(ego.position[0]),
+            ego.x,
             ego.band(),
             float(ego.speed) / MPH,
             snap.x,
@@ -147,7 +147,7 @@ class PaperGrid:
             snap.speed / MPH,
             env.params.lanes_count,
         )
-        first = obs_grid.first_rows(float(ego.position[0]), snap.x)
+        first = obs_grid.first_rows(ego.x, snap.x)
         env.sensed = int(obs_grid.in_grid(first).sum())  # the cars in the grid
         return {key: value.copy() for key, value in env.observation.items()}
 
@@ -332,7 +332,7 @@ class LaneChangeEnv(AbstractEnv):
         min_steps = max(1, round(self.params.decision_min_interval_s / self.dt))
         self._period = _Period(
             target_y=lane * self.params.lane_width,
-            start_x=float(self.vehicle.position[0]),
+            start_x=self.vehicle.x,
             min_steps=min_steps,
             max_steps=max(min_steps, round(self.params.max_decision_period_s / self.dt)),
         )
@@ -366,7 +366,7 @@ class LaneChangeEnv(AbstractEnv):
         """The period's outcome and the episode's running totals."""
         request, period = self.request, self._period
         self.period_s = period.steps * self.dt
-        period_m = float(self.vehicle.position[0]) - period.start_x
+        period_m = self.vehicle.x - period.start_x
         self.outcome = DecisionOutcome(
             speed_mph=period_m / max(self.period_s, 1e-9) / MPH,
             collisions=period.collisions,
@@ -395,7 +395,7 @@ class LaneChangeEnv(AbstractEnv):
         snap = self.traffic.snapshot()
         in_lane = snap.lane == target_lane
         ego = self.vehicle
-        rules, x = self.params.rules, float(ego.position[0])
+        rules, x = self.params.rules, ego.x
         if rules.check in ("gap", "both"):
             gap = snap.x[in_lane] - x
             if np.any((gap < rules.gap_ahead_m) & (gap > -rules.gap_behind_m)):
@@ -404,7 +404,7 @@ class LaneChangeEnv(AbstractEnv):
             return True
         return self.rule_filter.is_safe(
             x,
-            float(ego.position[1]),
+            ego.y,
             float(ego.speed),
             target_lane * self.params.lane_width,
             snap.x[in_lane],
