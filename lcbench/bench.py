@@ -1030,37 +1030,15 @@ def interleaved_rounds(
     learner but for `kernels`), one DQNLearner of each in this process on the same memories,
     `blocks` blocks of ~`block_steps` gradient steps each, in ABBA order. Sections of a bench
     run minutes apart, and this machine's speed drifts by more than the fused kernels' gain
-    between them; alternating blocks puts the drift on both alike. The memories hold random
-    grids (a round's cost does not depend on the values), enough for a batch from each."""
+    between them; alternating blocks puts the drift on both alike."""
     import torch
 
-    from lcbench.agents.dqn import DQNLearner
-    from lcbench.agents.network import GRID_SHAPE
-    from lcbench.agents.replay import Transitions
     from lcbench.process import configure_process
 
     previous_threads = torch.get_num_threads()
     configure_process(threads)
-    learners = {
-        "reference": DQNLearner(reference, [seed + i for i in range(agents)]),
-        "fused": DQNLearner(fused, [seed + i for i in range(agents)]),
-    }
-    g = torch.Generator().manual_seed(seed)
+    learners = _on_random_memories({"reference": reference, "fused": fused}, agents, seed)
     everyone = list(range(agents))
-    for _ in range(4 * reference.batch_size):
-        grid = (torch.rand(agents, *GRID_SHAPE, generator=g) < 0.1).float()
-        ego = torch.rand(agents, 3, generator=g)
-        batch = Transitions(
-            grid=grid,
-            ego=ego,
-            action=torch.randint(3, (agents,), generator=g),
-            reward=torch.rand(agents, generator=g),
-            next_grid=grid.roll(1, dims=1),
-            next_ego=ego,
-            terminated=torch.zeros(agents, dtype=torch.bool),
-        )
-        for one in learners.values():
-            one.store(batch, everyone)
     rounds = max(1, block_steps // reference.updates_per_decision)
     for one in learners.values():  # warm: first calls allocate and compile
         for _ in range(rounds):
@@ -1075,6 +1053,84 @@ def interleaved_rounds(
             times[kernels].append(1e3 * (time.process_time() - start) / rounds)
     torch.set_num_threads(previous_threads)
     return InterleavedRounds(learner, agents, rounds, times)
+
+
+def _on_random_memories(configs: dict, agents: int, seed: int) -> dict:
+    """One DQNLearner of `agents` agents per AgentConfig in `configs`, all on the same
+    memories of random grids (a round's cost does not depend on the values), enough for a
+    batch from each."""
+    import torch
+
+    from lcbench.agents.dqn import DQNLearner
+    from lcbench.agents.network import GRID_SHAPE
+    from lcbench.agents.replay import Transitions
+
+    learners = {
+        name: DQNLearner(c, [seed + i for i in range(agents)]) for name, c in configs.items()
+    }
+    g = torch.Generator().manual_seed(seed)
+    everyone = list(range(agents))
+    batch_size = max(c.batch_size for c in configs.values())
+    for _ in range(4 * batch_size):
+        grid = (torch.rand(agents, *GRID_SHAPE, generator=g) < 0.1).float()
+        ego = torch.rand(agents, 3, generator=g)
+        batch = Transitions(
+            grid=grid,
+            ego=ego,
+            action=torch.randint(3, (agents,), generator=g),
+            reward=torch.rand(agents, generator=g),
+            next_grid=grid.roll(1, dims=1),
+            next_ego=ego,
+            terminated=torch.zeros(agents, dtype=torch.bool),
+        )
+        for one in learners.values():
+            one.store(batch, everyone)
+    return learners
+
+
+# What `update_round_probe` times by default: the paper learner's round at K = 5, a
+# paper-table job's (~80% of its CPU is update rounds).
+PROBE_AGENTS, PROBE_BLOCKS, PROBE_ROUNDS = 5, 5, 6
+
+
+def update_round_probe(
+    cfg,
+    agents: int = PROBE_AGENTS,
+    blocks: int = PROBE_BLOCKS,
+    rounds: int = PROBE_ROUNDS,
+    seed: int = 0,
+    threads: int = 1,
+) -> float:
+    """This machine's speed now: the median over `blocks` blocks of `rounds` update rounds of
+    the CPU ms per agent of one round of `agents` learners (AgentConfig `cfg`) on random
+    memories. The same code's round has taken a third longer in one hour than in another
+    here (3.8 -> 5.2-5.7 ms per agent in training runs of 2026-12-24), so a sweep's wall
+    time is read beside this: `pipelines.reproduce` records it before and after each stage."""
+    import torch
+
+    from lcbench.process import configure_process
+
+    previous_threads = torch.get_num_threads()
+    configure_process(threads)
+    learner = _on_random_memories({"probe": cfg}, agents, seed)["probe"]
+    everyone = list(range(agents))
+    learner.update(everyone)  # warm: first calls allocate and compile
+    times = []
+    for _ in range(blocks):
+        start = time.process_time()
+        for _ in range(rounds):
+            learner.update(everyone)
+        times.append(1e3 * (time.process_time() - start) / rounds / agents)
+    torch.set_num_threads(previous_threads)
+    return float(np.median(times))
+
+
+def format_probe(ms: float, when: str) -> str:
+    return (
+        f"Machine probe at the {when} (as make reproduce's timing file records it around each"
+        f" sweep): {ms:.2f} ms CPU per agent of one K={PROBE_AGENTS} update round of the paper"
+        " learner on random memories"
+    )
 
 
 def format_interleaved(results: list[InterleavedRounds]) -> list[str]:

@@ -1,6 +1,9 @@
 """`python -m pipelines.bench` (`make bench`): environment and training throughput here.
 
 Measured in one run, printed as each part finishes:
+- at the start and again at the end, the machine probe (`lcbench.bench.update_round_probe`, the
+  unit `make reproduce`'s timing file records around each sweep): how far the machine's speed
+  drifted over the bench;
 - a full lap of lcbench/LaneChange-v0 at the default density with the fast traffic core, the
   same with the SUMO core (as many decisions as the fast core's line: `fast_decisions`) beside
   it, the same with the stock (highway-env) core, and stock highway-v0 with the same lanes,
@@ -64,6 +67,9 @@ def run(c: BenchConfig, out=print) -> None:
     """Measure and print, each part as soon as it is measured."""
     env = dict(c.env)
     out(f"lcbench bench on {platform.machine()}, Python {platform.python_version()}, one process")
+    learners = learner_configs(c)
+    probe = learners["paper"].agent, c.train_threads
+    out(bench.format_probe(bench.update_round_probe(probe[0], threads=probe[1]), "start"))
     fast = bench.lap_throughput("fast", c.seed, env, c.fast_decisions, c.p_change)
     out("\n".join(bench.format_result(fast)))
     sumo = bench.lap_throughput("sumo", c.seed, env, c.fast_decisions, c.p_change)
@@ -78,7 +84,6 @@ def run(c: BenchConfig, out=print) -> None:
         c.train_decisions, c.seed, env, c.train_episodes, c.train_threads
     )
     out("\n".join(bench.format_training(training)))
-    learners = learner_configs(c)
     out(
         "Batched training (train_dqn: K seeds in one process, one thread; agent-decisions per"
         " CPU-second = total CPU seconds / (K x decisions); CPU time by time.process_time):"
@@ -130,6 +135,7 @@ def run(c: BenchConfig, out=print) -> None:
         for k in (c.interleaved_agents if c.interleaved_blocks > 0 else [])
     ]
     out("\n".join(bench.format_interleaved(interleaved)))
+    out(bench.format_probe(bench.update_round_probe(probe[0], threads=probe[1]), "end"))
 
 
 def learner_configs(c: BenchConfig) -> dict[str, Config]:

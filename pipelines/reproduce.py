@@ -3,6 +3,9 @@
 Each experiment is `python -m pipelines.train --multirun experiment=<name>` with the chosen
 launcher; the train pipeline skips points already FINISHED in MLflow and resumes interrupted
 ones, so repeating the command only does what is missing. The stages talk through MLflow only.
+Before the first stage and after each sweep it times a fixed update round (`machine_probe`, a
+few seconds; `probe=false` skips it): this machine's speed drifts by a third between hours, so
+the timing file keeps it beside each wall time.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from pipelines._common import (
     compose_config,
     interrupts_outside_config_code,
     precheck,
+    to_config,
 )
 from pipelines.archive import archive_dir
 from pipelines.schema import ReproduceConfig
@@ -122,12 +126,28 @@ def run_stage(name: str, command: list[str]) -> tuple[int, float]:
     return code, seconds
 
 
+PROBE_UNIT = (
+    "CPU ms per agent of one update round of the default run's learner at K = 5 on random"
+    " memories (lcbench.bench.update_round_probe): this machine's speed at the time"
+)
+
+
+def machine_probe() -> float:
+    """`update_round_probe` of the default run's learner, one thread (as a sweep's jobs)."""
+    from lcbench.bench import update_round_probe
+
+    return round(update_round_probe(to_config(compose_config("config", [])).agent), 3)
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="reproduce")
 def _hydra_main(raw) -> None:
     cfg = typed(raw)
     timings: dict[str, dict] = {}
     failed = []
     total_start = time.perf_counter()
+    if cfg.probe:
+        timings["probe"] = {"unit": PROBE_UNIT, "before_ms": machine_probe()}
+        print(f"\n=== machine probe: {timings['probe']['before_ms']:.2f} ms", flush=True)
     if cfg.import_archive and not archived(cfg.archive_overrides).is_dir():
         print(f"\n=== import results: none yet ({archived(cfg.archive_overrides)} is absent)")
     elif cfg.import_archive:
@@ -139,6 +159,8 @@ def _hydra_main(raw) -> None:
     for experiment in cfg.experiments:
         code, seconds = run_stage(f"sweep {experiment}", sweep_command(cfg, experiment))
         timings[experiment] = {"exit": code, "wall_s": round(seconds, 1)}
+        if cfg.probe:
+            timings[experiment]["probe_after_ms"] = machine_probe()
         if code != 0:
             failed.append(experiment)
     if cfg.report:
@@ -154,8 +176,13 @@ def _hydra_main(raw) -> None:
     timing_file.write_text(json.dumps(timings, indent=2) + "\n")
     print(f"\nwall time: {timings['total']['wall_s'] / 60:.1f} min ({timing_file})")
     for stage, info in timings.items():
-        if stage != "total":
-            print(f"  {stage:<16} {info['wall_s'] / 60:6.1f} min  exit {info['exit']}")
+        if stage not in ("total", "probe"):
+            probe = (
+                f"  probe after {info['probe_after_ms']:.2f} ms" if "probe_after_ms" in info else ""
+            )
+            print(f"  {stage:<16} {info['wall_s'] / 60:6.1f} min  exit {info['exit']}{probe}")
+    if "probe" in timings:
+        print(f"  probe before: {timings['probe']['before_ms']:.2f} ms ({PROBE_UNIT})")
     if failed:
         print(f"lcbench-reproduce: failed stages: {', '.join(failed)}", file=sys.stderr)
         sys.exit(1)

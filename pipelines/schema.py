@@ -48,6 +48,9 @@ class ReproduceConfig:
     report: bool = True
     report_overrides: list[str] = field(default_factory=list)  # e.g. [out_dir=/tmp/report]
     timing_file: str | None = None  # null: <report out_dir>/reproduce_timing.json
+    # the machine's speed before and after each stage, into the timing file (a few seconds
+    # each): lcbench.bench.update_round_probe on the default run's learner
+    probe: bool = True
 
 
 @dataclass

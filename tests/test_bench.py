@@ -225,3 +225,22 @@ def test_flop_count_of_the_keras_network():
     # per transition: conv1 43,008 + conv2 2,561,024 + conv3 480,192 + head 1,937,920 MACs
     per = 43_008 + 61 * 41 * 64 * 16 + 61 * 41 * 3 * 64 + (7_506 * 256 + 256 * 64 + 64 * 3)
     assert bench.forward_flop(16, "keras_as_run") == 2.0 * 16 * per
+
+
+def test_update_round_probe_times_each_block_per_agent_and_restores_the_threads(monkeypatch):
+    import torch
+
+    clock = iter(range(0, 1000, 3))  # each block of rounds takes 3 s of "CPU"
+    monkeypatch.setattr(bench.time, "process_time", lambda: next(clock))
+    threads = torch.get_num_threads()
+    ms = bench.update_round_probe(AgentConfig(), agents=2, blocks=3, rounds=2, threads=1)
+    assert ms == pytest.approx(3e3 / 2 / 2)  # 3 s over 2 rounds of 2 agents
+    assert torch.get_num_threads() == threads
+
+
+def test_the_bench_probes_the_machine_at_its_start_and_end(bench_text):
+    found = re.findall(
+        r"Machine probe at the (start|end) .*: (\d+\.\d\d) ms CPU per agent", bench_text
+    )
+    assert [when for when, _ in found] == ["start", "end"]
+    assert all(float(ms) > 0 for _, ms in found)

@@ -85,6 +85,15 @@ def smoke(tmp_path_factory):
     return client, client.get_experiment_by_name("lcbench").experiment_id, out
 
 
+def test_reproduce_times_the_machine_before_and_after_each_sweep(smoke):
+    _, _, out = smoke
+    timing = json.loads((out.parent / "timing.json").read_text())
+    assert "update round" in timing["probe"]["unit"]
+    assert timing["probe"]["before_ms"] > 0
+    assert timing["smoke_calibration"]["exit"] == 0
+    assert timing["smoke_calibration"]["probe_after_ms"] > 0
+
+
 def _test_means(client, exp_id, world, method, metric, experiment="smoke_claims"):
     """Per seed: the mean of a test run's per-episode metric, read from MLflow."""
     runs = client.search_runs(
