@@ -123,7 +123,12 @@ def _ctrl_c_when(spawn, args, ready, env=None, poll_s=0.2) -> tuple[str, str]:
         time.sleep(poll_s)
     assert proc.poll() is None, "it ended before it was ready for the Ctrl-C"
     os.killpg(proc.pid, signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:  # say what it was doing, not only that it hung
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        pytest.fail(f"still running 120 s after the Ctrl-C; its stderr:\n{stderr[-3000:]}")
     assert proc.returncode == 130, stderr[-3000:]
     assert "Traceback" not in stderr + stdout, stderr[-3000:]
     return stdout, stderr
