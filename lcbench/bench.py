@@ -1091,6 +1091,10 @@ def _on_random_memories(configs: dict, agents: int, seed: int) -> dict:
 # What `update_round_probe` times by default: the paper learner's round at K = 5, a
 # paper-table job's (~80% of its CPU is update rounds).
 PROBE_AGENTS, PROBE_BLOCKS, PROBE_ROUNDS = 5, 5, 6
+PROBE_UNIT = (
+    f"ms CPU per agent of one update round of K = {PROBE_AGENTS} default (paper) learners on"
+    " random memories (lcbench.bench.update_round_probe): this machine's speed at the time"
+)
 
 
 def update_round_probe(
@@ -1128,8 +1132,7 @@ def update_round_probe(
 def format_probe(ms: float, when: str) -> str:
     return (
         f"Machine probe at the {when} (as make reproduce's timing file records it around each"
-        f" sweep): {ms:.2f} ms CPU per agent of one K={PROBE_AGENTS} update round of the paper"
-        " learner on random memories"
+        f" sweep): {ms:.2f} {PROBE_UNIT}"
     )
 
 

@@ -68,8 +68,12 @@ def run(c: BenchConfig, out=print) -> None:
     env = dict(c.env)
     out(f"lcbench bench on {platform.machine()}, Python {platform.python_version()}, one process")
     learners = learner_configs(c)
-    probe = learners["paper"].agent, c.train_threads
-    out(bench.format_probe(bench.update_round_probe(probe[0], threads=probe[1]), "start"))
+
+    def probe(when: str) -> None:
+        ms = bench.update_round_probe(learners["paper"].agent, threads=c.train_threads)
+        out(bench.format_probe(ms, when))
+
+    probe("start")
     fast = bench.lap_throughput("fast", c.seed, env, c.fast_decisions, c.p_change)
     out("\n".join(bench.format_result(fast)))
     sumo = bench.lap_throughput("sumo", c.seed, env, c.fast_decisions, c.p_change)
@@ -135,7 +139,7 @@ def run(c: BenchConfig, out=print) -> None:
         for k in (c.interleaved_agents if c.interleaved_blocks > 0 else [])
     ]
     out("\n".join(bench.format_interleaved(interleaved)))
-    out(bench.format_probe(bench.update_round_probe(probe[0], threads=probe[1]), "end"))
+    probe("end")
 
 
 def learner_configs(c: BenchConfig) -> dict[str, Config]:

@@ -126,12 +126,6 @@ def run_stage(name: str, command: list[str]) -> tuple[int, float]:
     return code, seconds
 
 
-PROBE_UNIT = (
-    "CPU ms per agent of one update round of the default run's learner at K = 5 on random"
-    " memories (lcbench.bench.update_round_probe): this machine's speed at the time"
-)
-
-
 def machine_probe() -> float:
     """`update_round_probe` of the default run's learner, one thread (as a sweep's jobs)."""
     from lcbench.bench import update_round_probe
@@ -146,6 +140,8 @@ def _hydra_main(raw) -> None:
     failed = []
     total_start = time.perf_counter()
     if cfg.probe:
+        from lcbench.bench import PROBE_UNIT
+
         timings["probe"] = {"unit": PROBE_UNIT, "before_ms": machine_probe()}
         print(f"\n=== machine probe: {timings['probe']['before_ms']:.2f} ms", flush=True)
     if cfg.import_archive and not archived(cfg.archive_overrides).is_dir():
@@ -182,7 +178,9 @@ def _hydra_main(raw) -> None:
             )
             print(f"  {stage:<16} {info['wall_s'] / 60:6.1f} min  exit {info['exit']}{probe}")
     if "probe" in timings:
-        print(f"  probe before: {timings['probe']['before_ms']:.2f} ms ({PROBE_UNIT})")
+        print(
+            f"  probe before: {timings['probe']['before_ms']:.2f} ms ({timings['probe']['unit']})"
+        )
     if failed:
         print(f"lcbench-reproduce: failed stages: {', '.join(failed)}", file=sys.stderr)
         sys.exit(1)
