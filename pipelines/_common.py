@@ -277,28 +277,42 @@ _CONFIG_CODE = (
     "hydra.core.hydra_config",
     "hydra.core.override_parser",
 )
+# MLflow's SQL store and the SQLAlchemy under it: a KeyboardInterrupt raised inside one of its
+# calls (~8% of the places in a write or a search) can leave that call's SQLite connection
+# holding the file's lock for as long as the exception lives, and the handler that then marks
+# the run KILLED, or the sweep's summary that ends its parent run, waits on that lock (20 s
+# per try, minutes in all). A Ctrl-C is held until the store call returns. Not the HTTP
+# store: a Ctrl-C while it retries an unreachable server stops it at once.
+_SQL_STORE_CODE = (
+    "sqlalchemy",
+    "alembic",
+    "mlflow.store.db",
+    "mlflow.store.tracking.sqlalchemy_store",
+    "mlflow.store.model_registry.sqlalchemy_store",
+)
+_HELD_CODE = _CONFIG_CODE + _SQL_STORE_CODE
 HELD_INTERRUPT_RETRY_S = 0.02  # how soon a held Ctrl-C is tried again
 
 
-def in_config_code(frame) -> bool:
-    """Whether `frame` or a frame it was called from runs Hydra's or OmegaConf's config code."""
+def in_held_code(frame) -> bool:
+    """Whether `frame` or a frame it was called from runs config code or SQL store code."""
     while frame is not None:
-        if frame.f_globals.get("__name__", "").startswith(_CONFIG_CODE):
+        if frame.f_globals.get("__name__", "").startswith(_HELD_CODE):
             return True
         frame = frame.f_back
     return False
 
 
-class _OutsideConfigCode:
+class _OutsideHeldCode:
     """The SIGINT handler: KeyboardInterrupt at once, or a moment later when the signal lands
-    in config code (tried again from a timer thread until the composition has returned)."""
+    in config or SQL store code (tried again from a timer thread until that code returned)."""
 
     def __init__(self) -> None:
         self.held = False
         self.timer: threading.Timer | None = None
 
     def __call__(self, signum, frame) -> None:
-        if not in_config_code(frame):
+        if not in_held_code(frame):
             self.held = False
             raise KeyboardInterrupt
         self.held = True
@@ -319,16 +333,18 @@ class _OutsideConfigCode:
 
 
 @contextmanager
-def interrupts_outside_config_code() -> Iterator[None]:
-    """Ctrl-C raises KeyboardInterrupt only outside Hydra's config loading and OmegaConf. One
-    that lands while Hydra composes a sweep's next point comes out of them as a config error
-    ("'NoneType' object has no attribute '_invalidate_flags_cache'", exit 1, not 130) and can
-    break their caches for the compositions after it; it is held until the composition has
-    returned. A Ctrl-C still held when the block ends is raised there."""
+def interrupts_outside_held_code() -> Iterator[None]:
+    """Ctrl-C raises KeyboardInterrupt only outside Hydra's config loading, OmegaConf and the
+    SQL store (`_HELD_CODE`). One that lands while Hydra composes a sweep's next point comes
+    out of them as a config error ("'NoneType' object has no attribute
+    '_invalidate_flags_cache'", exit 1, not 130) and can break their caches for the
+    compositions after it; one inside a store call can leave the SQLite file locked. It is
+    held until that code has returned. A Ctrl-C still held when the block ends is raised
+    there."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    handler = _OutsideConfigCode()
+    handler = _OutsideHeldCode()
     previous = signal.signal(signal.SIGINT, handler)
     try:
         yield
@@ -345,7 +361,7 @@ RESUME_HINT = "rerun the same command: finished runs are skipped, interrupted on
 def command(prog: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
     """A command's `main`: Python's own Ctrl-C handler back in place of the one that ended the
     command quietly while it was importing (`pipelines/__init__.py`), Ctrl-C held while config
-    code runs, and a Ctrl-C that nothing inside handled ends it with one line
+    or SQL store code runs, and a Ctrl-C that nothing inside handled ends it with one line
     ("<prog>: interrupted") and exit status 130 instead of a traceback."""
 
     def wrap(main: Callable[..., None]) -> Callable[..., None]:
@@ -354,7 +370,7 @@ def command(prog: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
             if threading.current_thread() is threading.main_thread():
                 signal.signal(signal.SIGINT, signal.default_int_handler)
             try:
-                with interrupts_outside_config_code():
+                with interrupts_outside_held_code():
                     main(*args, **kwargs)
             except KeyboardInterrupt:
                 print(f"{prog}: interrupted", file=sys.stderr)
@@ -375,15 +391,15 @@ LOKY_WORKER = "joblib.externals.loky.backend.popen_loky_posix"
 
 def hold_interrupts_in_worker() -> None:
     """In a sweep's loky worker, hold a Ctrl-C (the terminal sends it to every process of the
-    sweep) while config code runs, as `interrupts_outside_config_code` does in the command's
-    process: the worker composes its point itself (the launcher's `execute_job`), and a
+    sweep) while config or SQL store code runs, as `interrupts_outside_held_code` does in the
+    command's process: the worker composes its point itself (the launcher's `execute_job`), and a
     KeyboardInterrupt that OmegaConf turns into a config error there made the point a failed
     one ("FAILED" in its status record, with that error) instead of an interrupted one. Set
     when the worker imports this module to unpickle its task, before it composes."""
     if not in_loky_worker() or threading.current_thread() is not threading.main_thread():
         return
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        signal.signal(signal.SIGINT, _OutsideConfigCode())
+        signal.signal(signal.SIGINT, _OutsideHeldCode())
 
 
 hold_interrupts_in_worker()
@@ -428,9 +444,10 @@ def sweep_summary(prog: str, interrupted: bool = False) -> int:
 def summarized_sweep(prog: str) -> Iterator[None]:
     """Around a Hydra entry point: the sweep's summary at the end, and a non-zero exit if any
     point failed (Hydra exits 1 already when it saw the failure; this also covers the rest).
-    A Ctrl-C inside it is held while config code runs (`interrupts_outside_config_code`)."""
+    A Ctrl-C inside it is held while config or SQL store code runs
+    (`interrupts_outside_held_code`)."""
     try:
-        with interrupts_outside_config_code():
+        with interrupts_outside_held_code():
             yield
     except KeyboardInterrupt:  # Ctrl-C: what finished, then exit 130 without a traceback
         if PrepareTracking.sweep_dir is None:

@@ -30,7 +30,7 @@ from pipelines._common import (
     BadInput,
     command,
     compose_config,
-    interrupts_outside_config_code,
+    interrupts_outside_held_code,
     precheck,
     to_config,
 )
@@ -189,7 +189,7 @@ def _hydra_main(raw) -> None:
 @command("lcbench-reproduce")
 def main() -> None:
     try:
-        with interrupts_outside_config_code():
+        with interrupts_outside_held_code():
             precheck(sys.argv[1:], "reproduce", typed)
             _hydra_main()
     except KeyboardInterrupt:

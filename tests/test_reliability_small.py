@@ -6,6 +6,7 @@ still importing."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -22,6 +23,7 @@ import pytest
 from conftest import REPO
 from hydra.core.global_hydra import GlobalHydra
 from joblib import Parallel, delayed
+from mlflow.entities import Metric
 
 import pipelines
 import pipelines.report
@@ -166,12 +168,12 @@ def test_ctrl_c_in_a_sweep_says_it_was_interrupted_and_exits_130(tmp_path, spawn
     assert "method=keep_lane" in finished and "mobil" not in finished
 
 
-def _ctrl_c_at_call(position: int):
-    """A trace function that sends this process SIGINT at the `position`-th call into config
-    code (-1: never), counting the calls in `.calls`."""
+def _ctrl_c_at_call(position: int, modules: tuple[str, ...] = _common._CONFIG_CODE):
+    """A trace function that sends this process SIGINT at the `position`-th call into
+    `modules` (config code unless told; -1: never), counting the calls in `.calls`."""
 
     def trace(frame, event, arg):
-        if frame.f_globals.get("__name__", "").startswith(_common._CONFIG_CODE):
+        if frame.f_globals.get("__name__", "").startswith(modules):
             trace.calls += 1
             if trace.calls == position:
                 sys.settrace(None)
@@ -208,9 +210,9 @@ def _positions(spread: int = 110) -> range:
 
 def _outcome(position: int, held: bool, wait: bool = False) -> str:
     """What a Ctrl-C at `position` of a composition comes out as, the composition run inside
-    `interrupts_outside_config_code` (`held`) or under the process's own handler, waiting a
+    `interrupts_outside_held_code` (`held`) or under the process's own handler, waiting a
     moment after it where a held Ctrl-C may come (`held`, or `wait`: a handler that holds)."""
-    hold = _common.interrupts_outside_config_code() if held else contextlib.nullcontext()
+    hold = _common.interrupts_outside_held_code() if held else contextlib.nullcontext()
     try:
         with hold:
             _compose_with_ctrl_c_at(position)
@@ -240,6 +242,99 @@ def test_a_ctrl_c_anywhere_in_a_composition_is_a_keyboard_interrupt_and_breaks_n
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+class _StoreCalls:
+    """A point's kinds of store calls on a real SQLite store: a write, a tag, a search, a read;
+    each run with a Ctrl-C at a given call into SQL store code, and what came of it."""
+
+    def __init__(self, db: Path) -> None:
+        self.db = db
+        self.client = tracking.connect(f"sqlite:///{db}")
+        self.experiment_id = self.client.create_experiment("held")
+        self.run_id = self.client.create_run(self.experiment_id).info.run_id
+        self.runs = 0
+
+    def run(self) -> None:
+        self.runs += 1  # new metric rows each time (a repeated row is a constraint error)
+        metrics = [Metric("m", 1.0, self.runs, step) for step in range(5)]
+        self.client.log_batch(self.run_id, metrics=metrics)
+        self.client.set_tag(self.run_id, "t", str(self.runs))
+        self.client.search_runs([self.experiment_id], "attributes.status = 'RUNNING'")
+        self.client.get_run(self.run_id)
+
+    def calls(self) -> int:
+        """The fewest calls into SQL store code of a `run`, in three after a first (the first
+        ones open the pool and compile statements: later ones make fewer calls)."""
+        self.run()
+        counts = []
+        for _ in range(3):
+            counting = _ctrl_c_at_call(-1, _common._SQL_STORE_CODE)
+            sys.settrace(counting)
+            try:
+                self.run()
+            finally:
+                sys.settrace(None)
+            counts.append(counting.calls)
+        return min(counts)
+
+    def locked(self) -> bool:
+        con = sqlite3.connect(self.db, timeout=0, isolation_level=None)
+        try:
+            con.execute("BEGIN EXCLUSIVE")
+            con.execute("ROLLBACK")
+            return False
+        except sqlite3.OperationalError as exc:
+            assert "locked" in str(exc), exc
+            return True
+        finally:
+            con.close()
+
+    def outcome(self, position: int, held: bool) -> str:
+        """What a Ctrl-C at `position` came out as: "interrupted", "locked" (interrupted, the
+        store's file locked while the KeyboardInterrupt lives, as when the handler that marks
+        the run KILLED or the sweep's summary uses the store inside its `except`), "lost" (no
+        KeyboardInterrupt came) or the error the store turned it into."""
+        gc.collect()  # a connection the previous interrupt left open (in a cycle) is closed
+        hold = _common.interrupts_outside_held_code() if held else contextlib.nullcontext()
+        try:
+            with hold:
+                sys.settrace(_ctrl_c_at_call(position, _common._SQL_STORE_CODE))
+                try:
+                    self.run()
+                finally:
+                    sys.settrace(None)
+        except KeyboardInterrupt:
+            return "locked" if self.locked() else "interrupted"
+        except Exception as exc:  # what the store made of it
+            return f"{type(exc).__name__}: {exc}"
+        return "lost"
+
+
+@pytest.mark.slow
+def test_a_ctrl_c_in_a_store_call_is_held_and_leaves_the_store_unlocked(tmp_path):
+    """The CI run of 2026-12-24 caught a sweep still running 120 s after its Ctrl-C: the
+    KeyboardInterrupt had landed inside an MLflow SQL store call, whose connection kept the
+    SQLite file locked, and the sweep's summary waited on that lock to end its parent run.
+    Of the ~8,700 calls into SQL store code of a write, a tag, a search and a read, every 23rd
+    under Python's own handler: ~8% leave the file locked (29 of 380 on 2026-12-24), and now
+    and then SQLAlchemy swallows the KeyboardInterrupt or MLflow makes an MlflowException of
+    it. Held, a spread of places and the first ones found locked are each an interrupt with
+    the file free."""
+    store = _StoreCalls(tmp_path / "mlflow.db")
+    calls = store.calls()
+    locked = []
+    for position in range(1, calls, 23):
+        if store.outcome(position, held=False) == "locked":
+            locked.append(position)
+            if len(locked) == 3:
+                break
+    assert locked, "SQLAlchemy no longer leaves a lock behind: the store's hold may go"
+    positions = sorted({*locked, *range(1, calls, calls // 40)})
+    held = {p: store.outcome(p, held=True) for p in positions}
+    assert {p: o for p, o in held.items() if o != "interrupted"} == {}
+    assert not store.locked()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def _in_a_worker(position: int) -> tuple[str, str]:
     """Run in a sweep's loky worker (which imported this module, and with it pipelines._common,
     to unpickle the call, as it imports the train command to unpickle its task): its Ctrl-C
@@ -257,7 +352,7 @@ def test_a_ctrl_c_while_a_sweeps_worker_composes_its_point_is_an_interrupt():
     spoiled = next(p for p in _positions() if _outcome(p, held=False) != "interrupted")
     with Parallel(n_jobs=2, backend="loky") as parallel:  # n_jobs=1 would run it here
         handler, outcome = parallel([delayed(_in_a_worker)(spoiled)])[0]
-    assert handler == "_OutsideConfigCode"
+    assert handler == "_OutsideHeldCode"
     assert outcome == "interrupted"
 
 
@@ -331,7 +426,7 @@ def test_a_ctrl_c_still_held_when_the_block_ends_is_raised_there(monkeypatch):
     monkeypatch.setattr(_common, "HELD_INTERRUPT_RETRY_S", 60)  # no second try in time
     composed = []
     with pytest.raises(KeyboardInterrupt):
-        with _common.interrupts_outside_config_code():
+        with _common.interrupts_outside_held_code():
             composed.append(_compose_with_ctrl_c_at(1))
     assert composed[0].method.name == "mobil"  # the composition was not cut short
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
