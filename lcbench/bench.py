@@ -12,8 +12,9 @@ prints.
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -1031,28 +1032,41 @@ def interleaved_rounds(
     `blocks` blocks of ~`block_steps` gradient steps each, in ABBA order. Sections of a bench
     run minutes apart, and this machine's speed drifts by more than the fused kernels' gain
     between them; alternating blocks puts the drift on both alike."""
+    rounds = max(1, block_steps // reference.updates_per_decision)
+    with _process_threads(threads):
+        learners = _on_random_memories({"reference": reference, "fused": fused}, agents, seed)
+        for one in learners.values():  # warm: first calls allocate and compile
+            _round_ms(one, agents, rounds)
+        times: dict[str, list[float]] = {kernels: [] for kernels in learners}
+        for block in range(blocks):
+            order = ("reference", "fused") if block % 2 == 0 else ("fused", "reference")
+            for kernels in order:
+                times[kernels].append(_round_ms(learners[kernels], agents, rounds))
+    return InterleavedRounds(learner, agents, rounds, times)
+
+
+@contextlib.contextmanager
+def _process_threads(threads: int) -> Iterator[None]:
+    """`configure_process(threads)` inside the block, torch's thread count as it was after."""
     import torch
 
     from lcbench.process import configure_process
 
-    previous_threads = torch.get_num_threads()
+    previous = torch.get_num_threads()
     configure_process(threads)
-    learners = _on_random_memories({"reference": reference, "fused": fused}, agents, seed)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _round_ms(learner, agents: int, rounds: int) -> float:
+    """CPU ms of one of `rounds` update rounds of all `agents` agents of `learner`."""
     everyone = list(range(agents))
-    rounds = max(1, block_steps // reference.updates_per_decision)
-    for one in learners.values():  # warm: first calls allocate and compile
-        for _ in range(rounds):
-            one.update(everyone)
-    times: dict[str, list[float]] = {kernels: [] for kernels in learners}
-    for block in range(blocks):
-        order = ("reference", "fused") if block % 2 == 0 else ("fused", "reference")
-        for kernels in order:
-            start = time.process_time()
-            for _ in range(rounds):
-                learners[kernels].update(everyone)
-            times[kernels].append(1e3 * (time.process_time() - start) / rounds)
-    torch.set_num_threads(previous_threads)
-    return InterleavedRounds(learner, agents, rounds, times)
+    start = time.process_time()
+    for _ in range(rounds):
+        learner.update(everyone)
+    return 1e3 * (time.process_time() - start) / rounds
 
 
 def _on_random_memories(configs: dict, agents: int, seed: int) -> dict:
@@ -1110,22 +1124,10 @@ def update_round_probe(
     memories. The same code's round has taken a third longer in one hour than in another
     here (3.8 -> 5.2-5.7 ms per agent in training runs of 2026-12-24), so a sweep's wall
     time is read beside this: `pipelines.reproduce` records it before and after each stage."""
-    import torch
-
-    from lcbench.process import configure_process
-
-    previous_threads = torch.get_num_threads()
-    configure_process(threads)
-    learner = _on_random_memories({"probe": cfg}, agents, seed)["probe"]
-    everyone = list(range(agents))
-    learner.update(everyone)  # warm: first calls allocate and compile
-    times = []
-    for _ in range(blocks):
-        start = time.process_time()
-        for _ in range(rounds):
-            learner.update(everyone)
-        times.append(1e3 * (time.process_time() - start) / rounds / agents)
-    torch.set_num_threads(previous_threads)
+    with _process_threads(threads):
+        learner = _on_random_memories({"probe": cfg}, agents, seed)["probe"]
+        _round_ms(learner, agents, 1)  # warm: first calls allocate and compile
+        times = [_round_ms(learner, agents, rounds) / agents for _ in range(blocks)]
     return float(np.median(times))
 
 

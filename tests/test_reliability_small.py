@@ -183,14 +183,22 @@ def _ctrl_c_at_call(position: int, modules: tuple[str, ...] = _common._CONFIG_CO
     return trace
 
 
+def _traced(trace, fn, *args, **kwargs):
+    """fn(*args, **kwargs) with `trace` as this thread's trace function, removed after."""
+    sys.settrace(trace)
+    try:
+        return fn(*args, **kwargs)
+    finally:
+        sys.settrace(None)
+
+
 def _compose_with_ctrl_c_at(position: int):
     """The outcome of a sweep point's composition with a Ctrl-C at `position`."""
     GlobalHydra.instance().clear()
-    sys.settrace(_ctrl_c_at_call(position))
     try:
-        return _common.compose_config("config", POINT, hydra=True)
+        trace = _ctrl_c_at_call(position)
+        return _traced(trace, _common.compose_config, "config", POINT, hydra=True)
     finally:
-        sys.settrace(None)
         GlobalHydra.instance().clear()
 
 
@@ -200,11 +208,7 @@ POINT = ["method=mobil", "env=smoke"]
 def _positions(spread: int = 110) -> range:
     """`spread` places spread over one composition's calls into config code."""
     counting = _ctrl_c_at_call(-1)
-    sys.settrace(counting)
-    try:
-        _common.compose_config("config", POINT, hydra=True)
-    finally:
-        sys.settrace(None)
+    _traced(counting, _common.compose_config, "config", POINT, hydra=True)
     return range(1, counting.calls, counting.calls // spread)
 
 
@@ -268,11 +272,7 @@ class _StoreCalls:
         counts = []
         for _ in range(3):
             counting = _ctrl_c_at_call(-1, _common._SQL_STORE_CODE)
-            sys.settrace(counting)
-            try:
-                self.run()
-            finally:
-                sys.settrace(None)
+            _traced(counting, self.run)
             counts.append(counting.calls)
         return min(counts)
 
@@ -297,11 +297,7 @@ class _StoreCalls:
         hold = _common.interrupts_outside_held_code() if held else contextlib.nullcontext()
         try:
             with hold:
-                sys.settrace(_ctrl_c_at_call(position, _common._SQL_STORE_CODE))
-                try:
-                    self.run()
-                finally:
-                    sys.settrace(None)
+                _traced(_ctrl_c_at_call(position, _common._SQL_STORE_CODE), self.run)
         except KeyboardInterrupt:
             return "locked" if self.locked() else "interrupted"
         except Exception as exc:  # what the store made of it
