@@ -90,6 +90,10 @@ class TrackingConfig:
     uri: str | None = None  # None: $MLFLOW_TRACKING_URI, else sqlite:///<project>/mlflow.db
     experiment: str = "lcbench"
     skip_finished: bool = True  # a finished run with the same config hash is not run again
+    # a finished train run whose config differs only in reward terms that never fired in its
+    # training is this config's run too (the same rewards, so the same run bit for bit):
+    # copied as its own run, tagged, instead of trained again (`lcbench.stages.train`)
+    reuse_equal_rewards: bool = True
     parent_run_id: str | None = None  # the run's parent in MLflow: a sweep sets its own run
 
 

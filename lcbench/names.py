@@ -48,6 +48,9 @@ TAGS = {
     "cpu": "lcbench.cpu",
 }
 SEMANTICS_TAG = "lcbench.semantics"  # e.g. "env=1,learner=1" (lcbench/semantics.py)
+# A train run copied from a finished run of a config with the same rewards (its run id):
+# lcbench.stages.train, `tracking.reuse_equal_rewards`
+COPIED_FROM_TAG = "lcbench.copied_from"
 GIT_COMMIT_TAG = "lcbench.git_commit"
 GIT_DIRTY_TAG = "lcbench.git_dirty"
 VERSION_TAG_PREFIX = "lcbench.version."

@@ -48,6 +48,8 @@ def train_and_test(cfg: Config, choices: dict) -> dict:
         statuses.append(train.status)
         if train.status == "finished":
             log.info("train run %s (seed %d) finished: %s", train.run_id, c.seed, train.timing)
+        elif train.status == "copied":
+            log.info("train run %s (seed %d) %s", train.run_id, c.seed, train.reason)
         elif train.status == "skipped":
             log.info("train run %s (seed %d) already finished; skipped", train.run_id, c.seed)
         elif train.status == "failed":

@@ -6,7 +6,10 @@ measured from the ego's own positions step by step, never read from the env's in
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -14,7 +17,14 @@ from scenes import DT, KEEP, LEFT, MPH, RIGHT, make, scene, step
 
 from lcbench.env import EnvConfig, LaneChangeEnv
 from lcbench.env.lane_change_env import chain_collisions
-from lcbench.env.reward import reward_params
+from lcbench.env.reward import (
+    INERT_WHILE_ZERO,
+    DecisionOutcome,
+    RewardParams,
+    reward_params,
+    reward_terms,
+    same_rewards,
+)
 
 
 # --------------------------------------------------------------------------- decision timing
@@ -264,6 +274,57 @@ def test_a_chain_collision_costs_r_chain_per_collision():
         rec, reward, info = step(env, RIGHT, ego_lane=1, ego_speed=15.0, cars=cars)
         assert info["lane_changed"] and info["chain_collisions"] == 1
         assert reward == pytest.approx(speed_term(PAPER_REWARD, rec.mean_mph) - 1.0 + r_chain)
+
+
+# Each per-episode count of INERT_WHILE_ZERO, as the period's outcome it sums (lane_change_env).
+COUNT_OF_OUTCOME = {
+    "collisions": lambda o: o.collisions,
+    "illegal_requests": lambda o: int(o.illegal),
+    "chain_collisions": lambda o: o.chain_collisions,
+    "rule_vetoes": lambda o: int(o.vetoed),
+}
+OUTCOMES = [
+    DecisionOutcome(speed, co, chain, *flags)
+    for speed in (0.0, 12.5, 25.0, 49.5)
+    for co in (0, 1, 2)
+    for chain in (0, 1, 3)
+    for flags in itertools.product((False, True), repeat=5)
+]
+
+
+def _reward_bits(params: RewardParams, outcome: DecisionOutcome) -> bytes:
+    """The reward as the env sums it, as bits (so 0.0 and -0.0 differ)."""
+    return struct.pack("<d", float(sum(reward_terms(params, outcome).values())))
+
+
+def _changed(params: RewardParams, name: str) -> RewardParams:
+    value = getattr(params, name)
+    return dataclasses.replace(params, **{name: not value if isinstance(value, bool) else -37.5})
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(RewardParams)])
+def test_a_reward_field_is_inert_exactly_while_its_count_stays_zero(name):
+    """What copying a run of another reward variant rests on (lcbench.stages.train): a field
+    of INERT_WHILE_ZERO changes no period's reward, bit for bit, where its count is zero, and
+    does change one where it is not; a field outside it changes one with every count zero."""
+    base = RewardParams()
+    other = _changed(base, name)
+    differs = [o for o in OUTCOMES if _reward_bits(base, o) != _reward_bits(other, o)]
+    if name in INERT_WHILE_ZERO:
+        count = INERT_WHILE_ZERO[name]
+        assert differs and all(COUNT_OF_OUTCOME[count](o) > 0 for o in differs)
+        assert same_rewards(base, other, dict.fromkeys(COUNT_OF_OUTCOME, 0))
+        assert not same_rewards(base, other, {**dict.fromkeys(COUNT_OF_OUTCOME, 0), count: 1})
+    else:
+        quiet = [o for o in differs if all(c(o) == 0 for c in COUNT_OF_OUTCOME.values())]
+        assert quiet and not same_rewards(base, other, dict.fromkeys(COUNT_OF_OUTCOME, 0))
+
+
+def test_same_rewards_takes_a_missing_count_as_nonzero():
+    chain = reward_params("chain_collision")
+    assert same_rewards(reward_params("paper"), chain, {"chain_collisions": 0})
+    assert not same_rewards(reward_params("paper"), chain, {"collisions": 0})
+    assert same_rewards(chain, reward_params("paper", {"r_chain": -20.0}), {})
 
 
 def test_reward_overrides_are_applied():

@@ -17,7 +17,7 @@ from lcbench.names import GIT_COMMIT_TAG
 from lcbench.report.data import _test_cost
 from lcbench.stages import evaluate_stage, evaluate_stages, train_stage
 from lcbench.stages.policy import policy_factory
-from lcbench.stages.policy_model import log_policy_model
+from lcbench.stages.policy_model import find_policy_model, log_policy_model
 from lcbench.stages.train import train_stages
 from lcbench.tracking import run as run_module
 
@@ -226,3 +226,129 @@ def test_new_runs_started_together_wait_once_for_rivals(store, monkeypatch):
     assert len({r.run_id for r in runs}) == 3
     for run in runs:
         run.finish()
+
+
+def _learned(seeds=(0, 1, 2), reward: str = "paper") -> list[Config]:
+    """Short training runs; in them seed 0 collides and seeds 1 and 2 never do (asserted)."""
+    out = []
+    for seed in seeds:
+        cfg = small()
+        cfg.seed, cfg.env.reward, cfg.env.lap_length_m, cfg.train.episodes = seed, reward, 300.0, 3
+        out.append(cfg)
+    return out
+
+
+def _train(client, exp_id, cfgs, **tracking_keys):
+    for cfg in cfgs:
+        for key, value in tracking_keys.items():
+            setattr(cfg.tracking, key, value)
+    labels = [tracking.run_labels(c) for c in cfgs]
+    return train_stages(cfgs, client, exp_id, labels, progress=False)
+
+
+def _histories(client, run_id: str) -> dict:
+    names = [k for k in client.get_run(run_id).data.metrics if k.startswith("train/")]
+    return {
+        k: [(m.step, m.value) for m in sorted(client.get_metric_history(run_id, k), key=_step)]
+        for k in names
+    }
+
+
+def _step(metric):
+    return metric.step
+
+
+def _same_tensors(a, b) -> bool:
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same_tensors(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same_tensors(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def test_a_reward_variant_whose_terms_never_fired_is_copied_and_equals_its_training(store):
+    """heavy_collision differs from paper only in r_co: the paper runs that never collided are
+    copied (their rewards were the same at every decision), the one that did trains; each
+    copy equals, bit for bit, the run trained without copying (another experiment)."""
+    client, exp_id = store
+    paper = _train(client, exp_id, _learned())
+    collisions = [sum(r["collisions"] for r in p.records) for p in paper]
+    assert collisions[0] > 0 and collisions[1:] == [0, 0]  # the test's premise
+    heavy = _train(client, exp_id, _learned(reward="heavy_collision"))
+    assert [r.status for r in heavy] == ["finished", "copied", "copied"]
+    fresh_id = tracking.ensure_experiment(client, "trained", client.tracking_uri)
+    fresh = _train(client, fresh_id, _learned(reward="heavy_collision"), reuse_equal_rewards=False)
+    assert [r.status for r in fresh] == ["finished"] * 3
+    for k, (h, f) in enumerate(zip(heavy, fresh, strict=True)):
+        run = client.get_run(h.run_id)
+        assert run.info.status == "FINISHED" and run.data.params["env.reward"] == "heavy_collision"
+        assert run.data.tags.get("lcbench.copied_from") == (paper[k].run_id if k else None)
+        heavy_hash = tracking.config_hash(_learned(reward="heavy_collision")[k])
+        assert run.data.tags["lcbench.config_hash"] == heavy_hash
+        assert _histories(client, h.run_id) == _histories(client, f.run_id)
+        mine, theirs = (tracking.Run(client, i).load_checkpoint() for i in (h.run_id, f.run_id))
+        assert "segment" not in mine or k == 0  # a copy has no training cost of its own
+        assert _same_tensors(mine["agent"], theirs["agent"])
+        assert _same_tensors(mine["q_network"], theirs["q_network"])
+        assert _same_tensors(
+            tracking.load_q_network(client, h.run_id), tracking.load_q_network(client, f.run_id)
+        )
+        assert find_policy_model(client, h.run_id).source_run_id == h.run_id  # its own Model
+    chain = _train(client, exp_id, _learned(reward="chain_collision"))
+    assert [r.status for r in chain] == ["copied"] * 3  # no chain collision in any
+    again = _train(client, exp_id, _learned(reward="heavy_collision"))
+    assert [(r.status, r.run_id) for r in again] == [("skipped", r.run_id) for r in heavy]
+
+
+def test_a_copy_stopped_midway_resumes_into_the_same_run(store, monkeypatch):
+    client, exp_id = store
+    paper = _train(client, exp_id, _learned(seeds=(1,)))
+    real_log = tracking.Run.log_episodes
+
+    def interrupted(self, records, prefix, keys):
+        real_log(self, records[:1], prefix, keys)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tracking.Run, "log_episodes", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _train(client, exp_id, _learned(seeds=(1,), reward="chain_collision"))
+    monkeypatch.setattr(tracking.Run, "log_episodes", real_log)
+    (stopped,) = client.search_runs([exp_id], "tags.`lcbench.copied_from` != ''")
+    assert stopped.info.status == "KILLED"
+    (resumed,) = _train(client, exp_id, _learned(seeds=(1,), reward="chain_collision"))
+    assert resumed.status == "finished" and resumed.run_id == stopped.info.run_id
+    assert resumed.records == paper[0].records
+    assert _histories(client, resumed.run_id) == _histories(client, paper[0].run_id)
+    assert client.get_run(resumed.run_id).info.status == "FINISHED"
+
+
+def test_no_copy_without_skip_finished(store):
+    client, exp_id = store
+    _train(client, exp_id, _learned(seeds=(1,)))
+    (again,) = _train(
+        client, exp_id, _learned(seeds=(1,), reward="chain_collision"), skip_finished=False
+    )
+    assert again.status == "finished"
+
+
+def test_a_run_of_a_worlds_reward_override_is_found_for_a_named_variant(store):
+    """original_code = paper with r_co = -20 (world code_collision_penalty's override) plus a
+    charge for vetoed requests, which a DQN without the rule filter never has: the same run."""
+    client, exp_id = store
+    overridden = _learned(seeds=(0,))
+    overridden[0].env.reward_overrides = {"r_co": -20.0}
+    (source,) = _train(client, exp_id, overridden)
+    assert sum(r["collisions"] for r in source.records) > 0  # r_co fired, and is the same
+    (copied,) = _train(client, exp_id, _learned(seeds=(0,), reward="original_code"))
+    assert copied.status == "copied" and source.run_id in copied.reason
+    fresh_id = tracking.ensure_experiment(client, "trained", client.tracking_uri)
+    (fresh,) = _train(
+        client, fresh_id, _learned(seeds=(0,), reward="original_code"), reuse_equal_rewards=False
+    )
+    assert _histories(client, copied.run_id) == _histories(client, fresh.run_id)
+    assert _same_tensors(
+        tracking.load_q_network(client, copied.run_id),
+        tracking.load_q_network(client, fresh.run_id),
+    )

@@ -37,6 +37,32 @@ REWARD_VARIANTS: dict[str, RewardParams] = {
 }
 
 
+INERT_WHILE_ZERO: dict[str, str] = {
+    "r_co": "collisions",
+    "r_ch1": "illegal_requests",
+    "penalize_illegal": "illegal_requests",
+    "r_chain": "chain_collisions",
+    "charge_vetoed_requests": "rule_vetoes",
+}
+"""A coefficient or switch (key) that enters no period's reward while this per-episode count
+(value, `lcbench.names.LAP_METRICS`) stays zero: `reward_terms` reads it only for a period
+with a collision, an illegal request, a chain collision or a vetoed request."""
+
+
+def differing_fields(a: RewardParams, b: RewardParams) -> list[str]:
+    return [f.name for f in fields(RewardParams) if getattr(a, f.name) != getattr(b, f.name)]
+
+
+def same_rewards(a: RewardParams, b: RewardParams, totals: dict[str, float]) -> bool:
+    """Do `a` and `b` give every period the same reward, bit for bit, on laps whose episode
+    counts summed to `totals`? Only if each field they differ in is inert while a count that
+    stayed zero (`INERT_WHILE_ZERO`); a missing count is taken as nonzero."""
+    return all(
+        name in INERT_WHILE_ZERO and totals.get(INERT_WHILE_ZERO[name], 1) == 0
+        for name in differing_fields(a, b)
+    )
+
+
 def reward_params(variant: str, overrides: dict | None = None) -> RewardParams:
     """The named variant with coefficients or switches overridden; ValueError (one line naming
     the key) for an unknown name or a value of the wrong kind (switches are booleans,

@@ -83,7 +83,8 @@ INTRO = (
     "counted), split into the shares it logged; its CPU time is below its run time when other "
     "work shared the cores. A test run's time is its share of the test laps its job's seeds "
     "drove together and its own logging and video (`perf/seconds`; a run from before test runs "
-    "logged it: its duration). The runs are single-core work, "
+    "logged it: its duration). A training run copied from one with the same rewards (tag "
+    "`lcbench.copied_from`) cost nothing to train and is not timed. The runs are single-core work, "
     "so a sweep with J parallel jobs takes about the summed CPU time / J of wall time on J free "
     "cores, and more when other work shares them."
 )

@@ -14,11 +14,14 @@ log = logging.getLogger(__name__)
 @dataclass
 class StageResult:
     run_id: str | None
-    status: str  # "finished", "skipped" (found finished), "not_applicable", "not_started"
+    # "finished", "skipped" (found finished), "copied" (from a run with the same rewards,
+    # `lcbench.stages.train`), "not_applicable", "not_started"
+    status: str
     records: list[dict] = field(default_factory=list)
     summary: dict = field(default_factory=dict)
     timing: dict = field(default_factory=dict)
-    reason: str = ""  # why a run was "not_started" (driven elsewhere, no usable checkpoint)
+    reason: str = ""  # why a run was "not_started" (driven elsewhere, no usable checkpoint),
+    # or where a "copied" one came from
 
 
 def close_on_error(run: tracking.Run, exc: BaseException) -> None:

@@ -9,7 +9,9 @@ train, in one batched learner.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import itertools
 import logging
 
 from mlflow.tracking import MlflowClient
@@ -19,8 +21,21 @@ from lcbench.agents.dqn import train_dqn
 from lcbench.agents.network import precision_warning
 from lcbench.config import Config
 from lcbench.env.laps import joint_laps
+from lcbench.env.reward import (
+    INERT_WHILE_ZERO,
+    REWARD_VARIANTS,
+    differing_fields,
+    reward_params,
+    same_rewards,
+)
 from lcbench.errors import first_line
-from lcbench.names import EPISODE_METRICS, EPISODE_SENTINEL, LEARNING_METHODS, PERF_PREFIX
+from lcbench.names import (
+    COPIED_FROM_TAG,
+    EPISODE_METRICS,
+    EPISODE_SENTINEL,
+    LEARNING_METHODS,
+    PERF_PREFIX,
+)
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse
 from lcbench.stages.policy_model import log_policy_model
@@ -132,6 +147,67 @@ def _open(cfg: Config, client: MlflowClient, experiment_id: str, labels: dict):
     return run, checkpoint
 
 
+def equal_reward_source(cfg: Config, client: MlflowClient, experiment_id: str):
+    """(run id, final checkpoint) of a finished train run that is `cfg`'s run too, or None:
+    its config differs from `cfg` only in reward fields its training never used
+    (`same_rewards` on the episode counts of its checkpoint, which holds every episode). The
+    same rewards at every decision give the same transitions, updates and random draws, so
+    the same run bit for bit (tested). Looked for: every named variant, with `cfg`'s values
+    as overrides for all but some fields that can be inert (so a world's override is found)."""
+    mine = reward_params(cfg.env.reward, cfg.env.reward_overrides)
+    for variant, theirs in REWARD_VARIANTS.items():
+        differ = differing_fields(mine, theirs)
+        inert = [name for name in differ if name in INERT_WHILE_ZERO]
+        for n in range(len(inert), -1, -1):
+            for kept in itertools.combinations(inert, n):  # fields left at the variant's
+                overrides = {k: getattr(mine, k) for k in differ if k not in kept}
+                if (variant, overrides) == (cfg.env.reward, dict(cfg.env.reward_overrides)):
+                    continue  # cfg's own hash: `_open` looked for it already
+                found = _finished_with_reward(cfg, client, experiment_id, variant, overrides)
+                if found is None:
+                    continue
+                run_id, checkpoint = found
+                totals = {
+                    name: sum(r[name] for r in checkpoint["records"])
+                    for name in set(INERT_WHILE_ZERO.values())
+                }
+                if same_rewards(mine, reward_params(variant, overrides), totals):
+                    return run_id, checkpoint
+    return None
+
+
+def _finished_with_reward(cfg, client, experiment_id, variant: str, overrides: dict):
+    """(run id, final checkpoint) of `cfg`'s finished train run under another reward."""
+    other = copy.deepcopy(cfg)
+    other.env.reward, other.env.reward_overrides = variant, overrides
+    found = find_finished_train_run(client, experiment_id, other)
+    if found is None:
+        return None
+    checkpoint = tracking.Run(client, found.info.run_id).load_checkpoint()
+    if checkpoint is None or checkpoint["episode"] != cfg.train.episodes:
+        return None
+    if len(checkpoint["records"]) != cfg.train.episodes:
+        return None
+    return found.info.run_id, checkpoint
+
+
+def _copy_run(run: tracking.Run, cfg: Config, source_id: str, checkpoint: dict) -> StageResult:
+    """Fill a new run with the source's final checkpoint, episodes, Q-network and policy. A
+    copy stopped midway is resumed like a training run killed after its last episode."""
+    state = {k: v for k, v in checkpoint.items() if k != "segment"}  # its cost: the source's
+    try:
+        run.set_tags({COPIED_FROM_TAG: source_id})
+        run.save_checkpoint(state, state["q_network"])
+        run.log_episodes(state["records"], "train", EPISODE_METRICS["train"])
+    except BaseException as exc:
+        close_on_error(run, exc)
+        raise
+    _log_policy(run, state["q_network"], cfg.train.episodes - 1)
+    run.finish()
+    why = f"copied from run {source_id}: its training never fired a reward term the two differ in"
+    return StageResult(run.run_id, "copied", state["records"], reason=why)
+
+
 def _log_policy(run: tracking.Run, q_network: dict, step: int) -> None:
     """The trained greedy policy as the run's MLflow Model, before the run is FINISHED: a run
     stopped here resumes at its last checkpoint and logs it then."""
@@ -176,8 +252,13 @@ def train_stages(
         _open(cfg, client, experiment_id, label) for cfg, label in zip(cfgs, labels, strict=True)
     ]
     new = [i for i, (run, _) in enumerate(opened) if run is NEW]
+    sources = {}
+    if cfgs[0].tracking.skip_finished and cfgs[0].tracking.reuse_equal_rewards:
+        sources = {i: equal_reward_source(cfgs[i], client, experiment_id) for i in new}
     started = _start_all([cfgs[i] for i in new], client, experiment_id, [labels[i] for i in new])
     for i, run in zip(new, started, strict=True):
+        if sources.get(i) is not None and not isinstance(run, StageResult):
+            run = _copy_run(run, cfgs[i], *sources[i])
         opened[i] = run, None
     for i, (run, checkpoint) in enumerate(opened):
         if isinstance(run, StageResult):
