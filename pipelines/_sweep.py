@@ -215,6 +215,8 @@ def what_it_did(record: dict) -> str:
         parts.append(f"safety {result[SAFETY_RATE]:.2f}")
     if not result.get("tests") and result.get("ran", True):
         parts.append("trained (no test)")
+    if result.get("copied"):
+        parts.append(f"{result['copied']} train runs copied (same rewards as finished ones)")
     if outcome(record) == "skipped":
         parts.append("skipped (finished before)")
     else:
@@ -238,7 +240,8 @@ def eta_seconds(records: list[dict], plan: list[list[str]] | None, now: float) -
         return None
     measured: dict[str, list[float]] = {}
     for r in records:
-        if r["num"] < len(plan) and outcome(r) == "finished" and r.get("seconds"):
+        copied = (r.get("result") or {}).get("copied")
+        if r["num"] < len(plan) and outcome(r) == "finished" and r.get("seconds") and not copied:
             measured.setdefault(kind(plan[r["num"]]), []).append(r["seconds"])
     if not measured:
         return None

@@ -79,6 +79,9 @@ def train_and_test(cfg: Config, choices: dict) -> dict:
     if failed:
         raise RunFailed("; ".join(failed) + " (see the log above for why)")
     result["point"] = point_result(statuses, summaries)
+    copied = sum(train.status == "copied" for train in trains)
+    if copied:  # not a measure of what training such a point takes (the sweep's ETA)
+        result["point"]["copied"] = copied
     return result
 
 

@@ -227,6 +227,25 @@ def test_the_eta_expects_a_baseline_to_take_a_baselines_time():
     assert _sweep.eta_seconds(records, plan, now) == 2 * 20.0 + 400.0 + 200.0
 
 
+def test_a_point_whose_training_was_copied_is_no_measure_for_the_eta():
+    """A point whose train runs were copied (lcbench.stages.train) took seconds: the points
+    still to train are expected to take what a trained one took, and its line says why."""
+    plan = [["method=dqn", f"reward={r}"] for r in ("paper", "chain_collision", "heavy_collision")]
+    now = 10_000.0
+    records = [
+        {"num": 0, "status": "COMPLETED", "seconds": 600.0, "started": now - 900.0},
+        {"num": 1, "status": "COMPLETED", "seconds": 15.0, "started": now - 15.0},
+    ]
+    records[0]["result"], records[1]["result"] = (
+        {"ran": True},
+        {"ran": True, "copied": 3, "tests": 3},
+    )
+    assert _sweep.eta_seconds(records, plan, now) == 600.0
+    assert _sweep.what_it_did(records[1]) == (
+        "3 train runs copied (same rewards as finished ones), 0.2 min"
+    )
+
+
 def test_durations_read_as_a_person_would():
     assert _sweep.duration(384) == "6.4 min"
     assert _sweep.duration(25 * 60 + 10) == "25 min"

@@ -18,7 +18,7 @@ from lcbench.report.data import _test_cost
 from lcbench.stages import evaluate_stage, evaluate_stages, train_stage
 from lcbench.stages.policy import policy_factory
 from lcbench.stages.policy_model import find_policy_model, log_policy_model
-from lcbench.stages.train import train_stages
+from lcbench.stages.train import equal_reward_source, train_stages
 from lcbench.tracking import run as run_module
 
 
@@ -268,7 +268,9 @@ def _same_tensors(a, b) -> bool:
     return a == b
 
 
-def test_a_reward_variant_whose_terms_never_fired_is_copied_and_equals_its_training(store):
+def test_a_reward_variant_whose_terms_never_fired_is_copied_and_equals_its_training(
+    store, monkeypatch
+):
     """heavy_collision differs from paper only in r_co: the paper runs that never collided are
     copied (their rewards were the same at every decision), the one that did trains; each
     copy equals, bit for bit, the run trained without copying (another experiment)."""
@@ -276,6 +278,11 @@ def test_a_reward_variant_whose_terms_never_fired_is_copied_and_equals_its_train
     paper = _train(client, exp_id, _learned())
     collisions = [sum(r["collisions"] for r in p.records) for p in paper]
     assert collisions[0] > 0 and collisions[1:] == [0, 0]  # the test's premise
+    loads, load = [], tracking.Run.load_checkpoint
+    with monkeypatch.context() as patched:
+        patched.setattr(tracking.Run, "load_checkpoint", lambda r: loads.append(r) or load(r))
+        assert equal_reward_source(_learned(reward="heavy_collision")[0], client, exp_id) is None
+    assert loads == []  # its logged collisions said no: no checkpoint fetched
     heavy = _train(client, exp_id, _learned(reward="heavy_collision"))
     assert [r.status for r in heavy] == ["finished", "copied", "copied"]
     fresh_id = tracking.ensure_experiment(client, "trained", client.tracking_uri)

@@ -35,6 +35,7 @@ from lcbench.names import (
     EPISODE_SENTINEL,
     LEARNING_METHODS,
     PERF_PREFIX,
+    metric,
 )
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse
@@ -163,32 +164,47 @@ def equal_reward_source(cfg: Config, client: MlflowClient, experiment_id: str):
                 overrides = {k: getattr(mine, k) for k in differ if k not in kept}
                 if (variant, overrides) == (cfg.env.reward, dict(cfg.env.reward_overrides)):
                     continue  # cfg's own hash: `_open` looked for it already
-                found = _finished_with_reward(cfg, client, experiment_id, variant, overrides)
-                if found is None:
-                    continue
-                run_id, checkpoint = found
-                totals = {
-                    name: sum(r[name] for r in checkpoint["records"])
-                    for name in set(INERT_WHILE_ZERO.values())
-                }
-                if same_rewards(mine, reward_params(variant, overrides), totals):
+                other = reward_params(variant, overrides)
+                run_id = _finished_with_reward(cfg, client, experiment_id, variant, overrides)
+                if run_id is None or not same_rewards(mine, other, _logged_totals(client, run_id)):
+                    continue  # its logged counts first: a checkpoint is tens of MB
+                checkpoint = _final_checkpoint(client, run_id, cfg.train.episodes)
+                if checkpoint is not None and same_rewards(mine, other, _totals(checkpoint)):
                     return run_id, checkpoint
     return None
 
 
+COUNTS = sorted(set(INERT_WHILE_ZERO.values()))
+
+
 def _finished_with_reward(cfg, client, experiment_id, variant: str, overrides: dict):
-    """(run id, final checkpoint) of `cfg`'s finished train run under another reward."""
+    """The id of `cfg`'s finished train run under another reward, or None."""
     other = copy.deepcopy(cfg)
     other.env.reward, other.env.reward_overrides = variant, overrides
     found = find_finished_train_run(client, experiment_id, other)
-    if found is None:
+    return None if found is None else found.info.run_id
+
+
+def _logged_totals(client: MlflowClient, run_id: str) -> dict[str, float]:
+    """The counts of COUNTS a run logged, summed over its episodes (one never logged: absent)."""
+    totals = {}
+    for name in COUNTS:
+        history = tracking.retry(client.get_metric_history, run_id, metric("train", name))
+        if history:
+            totals[name] = sum(m.value for m in history)
+    return totals
+
+
+def _final_checkpoint(client: MlflowClient, run_id: str, episodes: int) -> dict | None:
+    """A finished run's checkpoint after its last episode, holding all of its episodes."""
+    checkpoint = tracking.Run(client, run_id).load_checkpoint()
+    if checkpoint is None or checkpoint["episode"] != episodes:
         return None
-    checkpoint = tracking.Run(client, found.info.run_id).load_checkpoint()
-    if checkpoint is None or checkpoint["episode"] != cfg.train.episodes:
-        return None
-    if len(checkpoint["records"]) != cfg.train.episodes:
-        return None
-    return found.info.run_id, checkpoint
+    return checkpoint if len(checkpoint["records"]) == episodes else None
+
+
+def _totals(checkpoint: dict) -> dict[str, float]:
+    return {name: sum(r[name] for r in checkpoint["records"]) for name in COUNTS}
 
 
 def _copy_run(run: tracking.Run, cfg: Config, source_id: str, checkpoint: dict) -> StageResult:
