@@ -249,13 +249,8 @@ def _train(client, exp_id, cfgs, **tracking_keys):
 def _histories(client, run_id: str) -> dict:
     names = [k for k in client.get_run(run_id).data.metrics if k.startswith("train/")]
     return {
-        k: [(m.step, m.value) for m in sorted(client.get_metric_history(run_id, k), key=_step)]
-        for k in names
+        k: sorted((m.step, m.value) for m in client.get_metric_history(run_id, k)) for k in names
     }
-
-
-def _step(metric):
-    return metric.step
 
 
 def _same_tensors(a, b) -> bool:
