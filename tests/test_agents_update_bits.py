@@ -5,10 +5,10 @@ transition per decision) spends its time streaming its 1.94M parameters, their g
 Adam's moments; its update was made cheaper without changing a bit of what it computes (the
 reference runs are keyed by lcbench.semantics.LEARNER, which did not move). Each shortcut is
 checked here against the code as it was (commit 24d3604), kept below as the reference: the
-one-row linear layer and its weight gradient written into the flat gradient buffer
-(`_RowLinear`), the flat gradient, Adam's sqrt of a raised second moment, Adam piece by piece,
-and whole learners of both networks with both update shapes: losses, actions, weights, target
-weights, Adam's moments and step counts.
+linear layer and its weight gradient written into the flat gradient buffer (`_Linear`), the
+flat gradient, Adam's sqrt of a raised second moment, Adam piece by piece, and whole learners
+of both networks with both update shapes: losses, actions, weights, target weights, Adam's
+moments and step counts.
 
 One thing is not as it was: the one-row layer's input gradient. The code before took it in one
 batched product over the K agents, which for the Keras network's head.0 (and misaligned
@@ -32,7 +32,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ---------------------------------------------------------------- the code before, as reference
-def reference_linear(x, weight, bias, into=None):
+def reference_linear(x, weight, bias, into=None, own=True):
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
 
@@ -165,43 +165,62 @@ def test_a_learner_computes_what_the_code_before_computed(
         assert_bitwise(now[key], before[key])
 
 
-# ------------------------------------------------------------------------- the one-row layer
+# ------------------------------------------------------------------------- the linear layer
+# (M rows per agent, in, out) of every layer `_Linear` takes, in the paper network at batch 16
+# (conv2 and conv3 over 16 x 39 positions) and the published code's at batch 1 (61 x 41), and
+# the one-row heads of the code's single-transition steps (and a misaligned width, 123).
+LAYER_SHAPES = [
+    (624, 512, 64),
+    (624, 64, 3),
+    (16, 120, 256),
+    (16, 256, 64),
+    (16, 64, 3),
+    (2501, 16, 64),
+    (2501, 64, 3),
+    (1, 7506, 256),
+    (1, 256, 64),
+    (1, 64, 3),
+    (1, 123, 256),
+]
+
+
 @pytest.mark.parametrize("into", [False, True])
 @pytest.mark.parametrize("k", [1, 2, 3, 5, 6])
-@pytest.mark.parametrize(("features", "out"), [(7506, 256), (256, 64), (64, 3), (123, 256)])
-def test_the_one_row_layer_is_autograds_baddbmm_bit_for_bit(k, features, out, into):
-    """Forward and all three gradients of `_RowLinear` against autograd's baddbmm, with the
+@pytest.mark.parametrize(("rows", "features", "out"), LAYER_SHAPES)
+def test_the_linear_layer_is_autograds_baddbmm_bit_for_bit(k, rows, features, out, into):
+    """Forward and all three gradients of `_Linear` against autograd's baddbmm, with the
     ReLU'd inputs (many +0) and signed upstream gradients (with zeros) of the real network;
     the weight's gradient into a new tensor or into a view of a wider (K, P) buffer."""
-    g = torch.Generator().manual_seed(k * features + out)
+    g = torch.Generator().manual_seed(k * features + out + rows)
     buffer = torch.full((k, out * features + 1000), float("nan"))
     view = buffer[:, 500 : 500 + out * features].view(k, out, features) if into else None
-    for _ in range(3):
-        x = torch.relu(torch.randn(k, 1, features, generator=g)).requires_grad_()
+    for _ in range(2 if rows > 1 else 3):
+        x = torch.relu(torch.randn(k, rows, features, generator=g)).requires_grad_()
         weight = torch.randn(k, out, features, generator=g).requires_grad_()
         bias = torch.randn(k, out, generator=g).requires_grad_()
-        upstream = torch.randn(k, 1, out, generator=g)
-        upstream[torch.rand(k, 1, out, generator=g) < 0.3] = 0.0
+        upstream = torch.randn(k, rows, out, generator=g)
+        upstream[torch.rand(k, rows, out, generator=g) < 0.3] = 0.0
         expected = reference_linear(x, weight, bias)
         with torch.enable_grad():
             got = network._linear(x, weight, bias, view)
         assert_bitwise(got, expected)
         grads = torch.autograd.grad(got, (x, weight, bias), upstream)
         plain = list(torch.autograd.grad(expected, (x, weight, bias), upstream))
-        plain[0] = torch.cat(  # the input's gradient: each agent's as alone
-            [
-                torch.autograd.grad(
-                    reference_linear(x[a : a + 1], weight[a : a + 1], bias[a : a + 1]),
-                    x,
-                    upstream[a : a + 1],
-                )[0][a : a + 1]
-                for a in range(k)
-            ]
-        )
+        if rows == 1:  # the input's gradient: each agent's as alone
+            plain[0] = torch.cat(
+                [
+                    torch.autograd.grad(
+                        reference_linear(x[a : a + 1], weight[a : a + 1], bias[a : a + 1]),
+                        x,
+                        upstream[a : a + 1],
+                    )[0][a : a + 1]
+                    for a in range(k)
+                ]
+            )
         for i, (a, b) in enumerate(zip(grads, plain, strict=True)):
-            if into and i == 1:
-                # Into a strided buffer MKL keeps a product's -0 where it wrote +0 before
-                # (for K > 1); Adam's state cannot see a zero's sign (tested below)
+            if i == 1:
+                # the other orientation (and, into a strided buffer, MKL) may give a product's
+                # -0 where autograd's gave +0; Adam's state cannot see a zero's sign (below)
                 assert_bitwise_but_zeros_sign(a, b)
             else:
                 assert_bitwise(a, b)
@@ -210,22 +229,39 @@ def test_the_one_row_layer_is_autograds_baddbmm_bit_for_bit(k, features, out, in
         assert bool(buffer[:, :500].isnan().all() and buffer[:, -500:].isnan().all())
 
 
-def test_only_one_row_with_gradients_takes_the_one_row_layer(monkeypatch):
+def test_the_first_convolution_stays_autograds_where_the_other_orientation_rounds_otherwise():
+    """conv.0 (8 inputs) is taken by autograd's baddbmm: MKL's g^T x for its weight's gradient
+    rounds otherwise than x^T g on the CPUs measured, and `_Linear` would take g^T x. What this
+    pins is that the network never routes conv.0 through `_Linear`, whatever MKL does."""
     calls = []
-    monkeypatch.setattr(network._RowLinear, "apply", lambda *a: calls.append(1) or 0)
+    original = network._Linear.apply
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(
+            network._Linear, "apply", lambda x, *a: calls.append(x.shape) or original(x, *a)
+        )
+        net = network.StackedQNet.from_nets([network.LaneChangeQNet() for _ in range(2)])
+        net(torch.rand(2, 16, 45, 3), torch.rand(2, 16, 3)).sum().backward()
+    assert calls == [(2, 16 * 39, 512), (2, 16 * 39, 64), (2, 16, 120), (2, 16, 256), (2, 16, 64)]
+
+
+def test_only_gradients_take_the_linear_layer(monkeypatch):
+    calls = []
+    monkeypatch.setattr(network._Linear, "apply", lambda *a: calls.append(1) or 0)
     x, w, b = torch.rand(2, 1, 5), torch.rand(2, 4, 5), torch.rand(2, 4)
+    rows = x.expand(2, 3, 5)
     network._linear(x, w, b)
-    assert calls == [1]
+    network._linear(rows, w, b)
+    assert calls == [1, 1]
     with torch.no_grad():
         assert_bitwise(network._linear(x, w, b), reference_linear(x, w, b))
-    rows = x.expand(2, 3, 5)
-    assert_bitwise(network._linear(rows, w, b), reference_linear(rows, w, b))
-    assert calls == [1]
+        assert_bitwise(network._linear(rows, w, b), reference_linear(rows, w, b))
+    assert_bitwise(network._linear(rows, w, b, own=False), reference_linear(rows, w, b))
+    assert calls == [1, 1]
 
 
 def test_the_flat_gradient_is_the_concatenation_of_the_gradients():
     """Weight gradients transposed as autograd's come (head.0's large enough for the blocked
-    copy), or contiguous, or already in the buffer as `_RowLinear` writes them."""
+    copy), or contiguous, or already in the buffer as `_Linear` writes them."""
     g = torch.Generator().manual_seed(0)
     nets = [network.LaneChangeQNet("keras_as_run") for _ in range(3)]
     stacked = network.StackedQNet.from_nets(nets)
@@ -245,7 +281,7 @@ def test_the_flat_gradient_is_the_concatenation_of_the_gradients():
         assert_bitwise(stacked.flat_grad(grads), expected)
 
 
-def test_the_online_networks_head_gradients_are_written_into_its_buffer(monkeypatch):
+def test_the_online_networks_weight_gradients_are_written_into_its_buffer(monkeypatch):
     copies = []
     monkeypatch.setattr(network, "_blocked_copy", lambda g: copies.append(g.shape) or False)
     cfg = AgentConfig(memory_size=50, network="keras_as_run", updates_per_decision=16)
@@ -260,7 +296,7 @@ def test_the_online_networks_head_gradients_are_written_into_its_buffer(monkeypa
     params = list(learner.online.params.values())
     grads = torch.autograd.grad(q.sum(), params)
     same = [network._same(g, v) for g, v in zip(grads, views, strict=True)]
-    assert same == [False] * 6 + [True, False] * 3
+    assert same == [False, False] + [True, False] * 5  # all weights but conv.0's
     assert (2, 256, 7506) not in copies
 
 

@@ -241,31 +241,43 @@ class _ShiftedRows(torch.autograd.Function):
 
 
 def _linear(
-    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, into: torch.Tensor | None = None
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    into: torch.Tensor | None = None,
+    own: bool = True,
 ) -> torch.Tensor:
-    """x (K, M, in) times each agent's weight (K, out, in), plus its bias (K, out). With one
-    row per agent and gradients on, `_RowLinear`; `into` (K, out, in) is then where the
-    weight's gradient is written (a view of the flat gradient buffer), if given."""
-    if x.shape[1] == 1 and torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type):
-        return _RowLinear.apply(x, weight, bias, into)
+    """x (K, M, in) times each agent's weight (K, out, in), plus its bias (K, out). With
+    gradients on and `own`, `_Linear`; `into` (K, out, in) is then where the weight's gradient
+    is written (a view of the flat gradient buffer), if given. Without `own`, autograd's."""
+    if own and torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type):
+        return _Linear.apply(x, weight, bias, into)
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
 
-class _RowLinear(torch.autograd.Function):
-    """`_linear` of one row per agent (M = 1: the published code's single-transition steps,
-    after the convolutions), whose weight gradient comes out in the weight's own layout.
+class _Linear(torch.autograd.Function):
+    """`_linear` with gradients, whose weight gradient comes out in the weight's own layout.
 
-    The forward and the input's gradient are autograd's for `torch.baddbmm` call for call. For
-    the weight autograd computes x^T g, (K, in, out), and hands back its transpose, a strided
-    view that costs a transposing copy into the flat gradient (7.7 MB for the Keras network's
-    head.0); here it is g^T x, (K, out, in), written straight into `into` where given (no copy
-    at all). With one row each element is one product x_i g_o either way, and MKL's two
-    orientations give the same bits (zeros' signs included; tested against autograd bitwise,
-    into a buffer and not, in tests/test_agents_update_bits.py).
+    The forward, the bias's gradient and (for M > 1 rows per agent) the input's gradient are
+    autograd's for `torch.baddbmm` call for call. For the weight autograd computes x^T g,
+    (K, in, out), and hands back its transpose, a strided view that costs a transposing copy
+    into the flat gradient (7.7 MB for the Keras network's head.0, 0.13 MB for the paper's
+    conv2 at K = 5); here it is g^T x, (K, out, in), written straight into `into` where given
+    (no copy at all). MKL's product in that orientation is also the faster one for the paper's
+    conv2 (64 x 624 x 512 per agent at batch 16): ~4% off the paper learner's update round at
+    K = 1 and 5 (interleaved in one process, 2026-12-25, an AMD EPYC). Each element is the
+    same sum of the same M products either way, and MKL gives the same bits (zeros' signs
+    aside, which Adam cannot see) for every layer but conv.0, whose 8 inputs take another of
+    MKL's kernels in one orientation (every element rounded otherwise), so conv.0 stays
+    autograd's. That is MKL's behaviour, measured, not a law: tests/test_agents_update_bits.py
+    checks every layer's shapes against autograd bitwise, into a buffer and not, and
+    tests/test_semantics.py the learner's golden digest per CPU kind (MKL runs other kernels
+    on Intel CPUs than on AMD ones).
 
-    The input's gradient g W is one (1, out) x (out, in) product per agent, as a K = 1 call:
-    one batched call over K agents rounded differently from K = 1 at the Keras network's
-    head.0 (256 x 7,506, on an AMD EPYC), so a seed's run depended on K."""
+    With one row per agent (M = 1: the published code's single-transition steps) the input's
+    gradient g W is one (1, out) x (out, in) product per agent, as a K = 1 call: one batched
+    call over K agents rounded differently from K = 1 at the Keras network's head.0 (256 x
+    7,506, on an AMD EPYC), so a seed's run depended on K."""
 
     @staticmethod
     def forward(ctx, x, weight, bias, into):
@@ -277,12 +289,15 @@ class _RowLinear(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor):
         x, weight = ctx.saved_tensors
         grad_x = None
-        if ctx.needs_input_grad[0]:  # each agent's own one-row product: as alone (K = 1)
+        if ctx.needs_input_grad[0] and grad.shape[1] == 1:  # each agent's own: as alone (K = 1)
             grad_x = torch.cat([grad[a : a + 1].bmm(weight[a : a + 1]) for a in range(len(grad))])
+        elif ctx.needs_input_grad[0]:
+            grad_x = grad.bmm(weight)
         grad_weight = None
         if ctx.needs_input_grad[1]:
             grad_weight = torch.bmm(grad.transpose(1, 2), x, out=ctx.into)
-        return grad_x, grad_weight, grad.squeeze(1), None
+        grad_bias = grad.squeeze(1) if grad.shape[1] == 1 else grad.sum(1)
+        return grad_x, grad_weight, grad_bias, None
 
 
 def stacked_forward(
@@ -302,13 +317,14 @@ def stacked_forward(
     k, b = grid.shape[:2]
     rows = GRID_SHAPE[0]
     windows = grid_windows(grid.reshape(k * b, *GRID_SHAPE))  # kb, 42, 2, 8
-    h = F.relu(_linear(windows.view(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0")))
+    # conv.0 keeps autograd's x^T g: for its 8 inputs MKL's g^T x rounds otherwise (`_Linear`)
+    h = F.relu(_linear(windows.view(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0"), own=False))
     if network == "keras_as_run":  # conv1's (channel, row, column) read as (row, column, channel)
         image = h.view(k * b, rows - 3, 2, 64).permute(0, 3, 1, 2)  # kb, 64, 42, 2
         windows = image.unfold(1, 4, 1).unfold(2, 2, 1)  # kb, 61, 41, 2, 4, 2
         h = windows.reshape(k, b * KERAS_IMAGE[0] * KERAS_IMAGE[1], 16)
-        h = F.relu(_linear(h, *_pair(p, "conv.2")))
-        h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*61*41, 3
+        h = F.relu(_linear(h, *_layer(p, "conv.2", into)))
+        h = F.relu(_linear(h, *_layer(p, "conv.4", into)))  # k, b*61*41, 3
         h = h.reshape(k, b, KERAS_CONV_OUT)  # channels_last flatten: (row, column, channel)
     else:
         h = h.reshape(k * b, rows - 3, 128)
@@ -316,12 +332,12 @@ def stacked_forward(
             h = F.relu(_ShiftedRows.apply(h, *_pair(p, "conv.2")))
         else:
             h = _RowWindows.apply(h).view(k, b * (rows - 6), 512)
-            h = F.relu(_linear(h, *_pair(p, "conv.2")))
-        h = F.relu(_linear(h, *_pair(p, "conv.4")))  # k, b*39, 3
+            h = F.relu(_linear(h, *_layer(p, "conv.2", into)))
+        h = F.relu(_linear(h, *_layer(p, "conv.4", into)))  # k, b*39, 3
         h = h.reshape(k, b, rows - 6, 3).transpose(2, 3).reshape(k, b, CONV_OUT)  # channel-major
-    h = F.relu(_linear(_joined(h, ego), *_pair(p, "head.0"), into.get("head.0.weight")))
-    h = F.relu(_linear(h, *_pair(p, "head.2"), into.get("head.2.weight")))
-    return _linear(h, *_pair(p, "head.4"), into.get("head.4.weight"))
+    h = F.relu(_linear(_joined(h, ego), *_layer(p, "head.0", into)))
+    h = F.relu(_linear(h, *_layer(p, "head.2", into)))
+    return _linear(h, *_layer(p, "head.4", into))
 
 
 def _joined(h: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
@@ -334,6 +350,11 @@ def _joined(h: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
 
 def _pair(p: dict[str, torch.Tensor], layer: str) -> tuple[torch.Tensor, torch.Tensor]:
     return p[f"{layer}.weight"], p[f"{layer}.bias"]
+
+
+def _layer(p: dict[str, torch.Tensor], layer: str, into: dict[str, torch.Tensor]) -> tuple:
+    """`_linear`'s weight, bias and where its weight's gradient goes (None: a new tensor)."""
+    return *_pair(p, layer), into.get(f"{layer}.weight")
 
 
 def parameters(network: str = "paper") -> int:
@@ -478,11 +499,11 @@ class StackedQNet:
         layout: this network's gradient buffer, overwritten by the next backward pass and call
         (each gradient bit for bit as autograd gave it; zeros in the padding).
 
-        A head weight's gradient on one row per agent is already in the buffer (`_RowLinear`
-        wrote it there, see `__call__`). Any other weight's comes out of autograd's batched
-        matrix product transposed, (K, out, in) with strides (., 1, out); reshaping a large one
-        copies it element by element (~15 ms for the Keras network's 1.92M-weight head.0), so
-        a large one is copied as K matrices, with torch's blocked transpose (~4 ms)."""
+        A weight's gradient taken through `_Linear` is already in the buffer (written there,
+        see `__call__`). Any other weight's comes out of autograd's batched matrix product
+        transposed, (K, out, in) with strides (., 1, out); reshaping a large one copies it
+        element by element (~15 ms for the Keras network's 1.92M-weight head.0), so a large
+        one is copied as K matrices, with torch's blocked transpose (~4 ms)."""
         views = self._grad_views()
         done = [_same(g, view) for g, view in zip(grads, views, strict=True)]
         for g, view, there in zip(grads, views, done, strict=True):
@@ -518,9 +539,9 @@ class StackedQNet:
                 q = stacked_forward(self.params, grid, ego, self.network)
             return q.float()
         into = None
-        if self.requires_grad and torch.is_grad_enabled() and grid.shape[1] == 1:
+        if self.requires_grad and torch.is_grad_enabled():
             names = [name for name, _ in layout(self.network)]
-            into = {n: v for n, v in zip(names, self._grad_views(), strict=True) if "head" in n}
+            into = dict(zip(names, self._grad_views(), strict=True))
         return stacked_forward(self.params, grid, ego, self.network, into, self.kernels)
 
     def copy_from(self, other: StackedQNet, agents: torch.Tensor) -> None:
