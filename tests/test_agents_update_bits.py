@@ -32,7 +32,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ---------------------------------------------------------------- the code before, as reference
-def reference_linear(x, weight, bias, into=None, own=True):
+def reference_linear(x, weight, bias, into=None, own_layout=True):
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
 
@@ -229,18 +229,19 @@ def test_the_linear_layer_is_autograds_baddbmm_bit_for_bit(k, rows, features, ou
         assert bool(buffer[:, :500].isnan().all() and buffer[:, -500:].isnan().all())
 
 
-def test_the_first_convolution_stays_autograds_where_the_other_orientation_rounds_otherwise():
+def test_the_first_convolution_stays_autograds_where_the_other_orientation_rounds_otherwise(
+    monkeypatch,
+):
     """conv.0 (8 inputs) is taken by autograd's baddbmm: MKL's g^T x for its weight's gradient
     rounds otherwise than x^T g on the CPUs measured, and `_Linear` would take g^T x. What this
     pins is that the network never routes conv.0 through `_Linear`, whatever MKL does."""
     calls = []
     original = network._Linear.apply
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(
-            network._Linear, "apply", lambda x, *a: calls.append(x.shape) or original(x, *a)
-        )
-        net = network.StackedQNet.from_nets([network.LaneChangeQNet() for _ in range(2)])
-        net(torch.rand(2, 16, 45, 3), torch.rand(2, 16, 3)).sum().backward()
+    monkeypatch.setattr(
+        network._Linear, "apply", lambda x, *a: calls.append(x.shape) or original(x, *a)
+    )
+    net = network.StackedQNet.from_nets([network.LaneChangeQNet() for _ in range(2)])
+    net(torch.rand(2, 16, 45, 3), torch.rand(2, 16, 3)).sum().backward()
     assert calls == [(2, 16 * 39, 512), (2, 16 * 39, 64), (2, 16, 120), (2, 16, 256), (2, 16, 64)]
 
 
@@ -255,7 +256,7 @@ def test_only_gradients_take_the_linear_layer(monkeypatch):
     with torch.no_grad():
         assert_bitwise(network._linear(x, w, b), reference_linear(x, w, b))
         assert_bitwise(network._linear(rows, w, b), reference_linear(rows, w, b))
-    assert_bitwise(network._linear(rows, w, b, own=False), reference_linear(rows, w, b))
+    assert_bitwise(network._linear(rows, w, b, own_layout=False), reference_linear(rows, w, b))
     assert calls == [1, 1]
 
 

@@ -245,12 +245,13 @@ def _linear(
     weight: torch.Tensor,
     bias: torch.Tensor,
     into: torch.Tensor | None = None,
-    own: bool = True,
+    own_layout: bool = True,
 ) -> torch.Tensor:
     """x (K, M, in) times each agent's weight (K, out, in), plus its bias (K, out). With
-    gradients on and `own`, `_Linear`; `into` (K, out, in) is then where the weight's gradient
-    is written (a view of the flat gradient buffer), if given. Without `own`, autograd's."""
-    if own and torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type):
+    gradients on and `own_layout`, `_Linear` (the weight's gradient in its own layout); `into`
+    (K, out, in) is then where that gradient is written (a view of the flat gradient buffer),
+    if given. Without `own_layout`, autograd's."""
+    if own_layout and torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type):
         return _Linear.apply(x, weight, bias, into)
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
@@ -318,7 +319,9 @@ def stacked_forward(
     rows = GRID_SHAPE[0]
     windows = grid_windows(grid.reshape(k * b, *GRID_SHAPE))  # kb, 42, 2, 8
     # conv.0 keeps autograd's x^T g: for its 8 inputs MKL's g^T x rounds otherwise (`_Linear`)
-    h = F.relu(_linear(windows.view(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0"), own=False))
+    h = F.relu(
+        _linear(windows.view(k, b * (rows - 3) * 2, 8), *_pair(p, "conv.0"), own_layout=False)
+    )
     if network == "keras_as_run":  # conv1's (channel, row, column) read as (row, column, channel)
         image = h.view(k * b, rows - 3, 2, 64).permute(0, 3, 1, 2)  # kb, 64, 42, 2
         windows = image.unfold(1, 4, 1).unfold(2, 2, 1)  # kb, 61, 41, 2, 4, 2
