@@ -37,9 +37,11 @@ def reference_linear(x, weight, bias, into=None, own_layout=True):
 
 
 def reference_flat_grad(self, grads):
-    """The concatenation of the gradients, in the flat layout (its padding zero)."""
+    """The concatenation of the gradients, in the flat layout (its padding zero), in the
+    network's gradient buffer (where a learner's Adam reads it)."""
     rows = torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1)
-    return torch.stack([network.unpacked(row, self.network) for row in rows])
+    flat = torch.stack([network.unpacked(row, self.network) for row in rows])
+    return self.grad_buffer().copy_(flat)
 
 
 @torch.no_grad()
