@@ -10,7 +10,6 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import DQNLoss
 
-from lcbench.agents import dqn
 from lcbench.agents.dqn import DQNLearner
 from lcbench.agents.network import make_actor
 from lcbench.agents.replay import Transitions
@@ -131,61 +130,6 @@ def test_an_agent_does_not_depend_on_which_agents_share_its_process(network):
     grid, ego = torch.rand(3, 45, 3), torch.rand(3, 3)
     eps = [0.5, 0.5, 0.5]
     assert alone.act(grid[1:2], ego[1:2], eps[:1]) == shared.act(grid, ego, eps)[1:2]
-
-
-def test_an_update_round_goes_in_passes_of_at_most_pass_rows_rows_on_the_cpu():
-    """Equal groups of consecutive agents: one pass up to PASS_ROWS rows (the whole networks
-    themselves), K = 5 at batch 16 as 2 + 3, single-transition steps as one pass."""
-    assert dqn.PASS_ROWS == 64
-    paper = AgentConfig(memory_size=100)
-    assert [a for a, _, _ in DQNLearner(paper, seeds=range(4)).passes(16)] == [slice(None)]
-    five = DQNLearner(paper, seeds=range(5))
-    assert [a for a, _, _ in five.passes(16)] == [slice(0, 2), slice(2, 5)]
-    assert [(a, o, t) for a, o, t in five.passes(1)] == [(slice(None), five.online, five.target)]
-    nine = DQNLearner(paper, seeds=range(9))
-    assert [a for a, _, _ in nine.passes(16)] == [slice(0, 3), slice(3, 6), slice(6, 9)]
-    agents, online, target = five.passes(16)[1]
-    assert online.flat.data_ptr() == five.online.flat[2].data_ptr()
-    assert target.flat.data_ptr() == five.target.flat[2].data_ptr()
-    assert online.grad_buffer().data_ptr() == five.online.grad_buffer()[2].data_ptr()
-
-
-@pytest.mark.parametrize(
-    "agent",
-    [
-        {},
-        {"kernels": "fused"},
-        {"precision": "bfloat16"},
-        {"network": "keras_as_run", "updates_per_decision": 16, "update_batch": 1},
-    ],
-    ids=["paper", "fused", "bfloat16", "code"],
-)
-def test_passes_change_no_bit(agent, monkeypatch):
-    """Five agents in passes of 2 + 3 and in one pass, fed the same transitions, sitting out
-    the same steps (a whole pass at a time, too): the same losses, weights, targets and Adam
-    moments, bitwise."""
-    cfg = AgentConfig(memory_size=200, **agent)
-    passes, whole = DQNLearner(cfg, seeds=range(5)), DQNLearner(cfg, seeds=range(5))
-    with monkeypatch.context() as m:
-        m.setattr(dqn, "PASS_ROWS", 10**6)
-        whole.passes(16), whole.passes(cfg.update_batch or cfg.batch_size)
-    assert len(passes.passes(16)) == 2 and len(whole.passes(16)) == 1
-    draw = stream(5, seed=3)
-    pattern = ([0, 1, 2, 3, 4], [0, 1], [2, 4], [3])
-    rounds = 4 if cfg.network == "keras_as_run" else 30
-    for _ in range(40):
-        t = draw()
-        passes.store(t, list(range(5)))
-        whole.store(t, list(range(5)))
-    for step in range(rounds):
-        agents = pattern[step % len(pattern)]
-        assert passes.update(agents) == whole.update(agents)
-    assert min(passes.updates) > 0
-    assert torch.equal(passes.online.flat, whole.online.flat)
-    assert torch.equal(passes.target.flat, whole.target.flat)
-    assert torch.equal(passes.adam.exp_avg, whole.adam.exp_avg)
-    assert torch.equal(passes.adam.exp_avg_sq, whole.adam.exp_avg_sq)
-    assert passes.updates == whole.updates
 
 
 def test_an_agents_checkpoint_continues_identically_in_another_slot():

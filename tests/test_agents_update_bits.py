@@ -37,11 +37,9 @@ def reference_linear(x, weight, bias, into=None, own_layout=True):
 
 
 def reference_flat_grad(self, grads):
-    """The concatenation of the gradients, in the flat layout (its padding zero), in the
-    network's gradient buffer (where a learner's Adam reads it)."""
+    """The concatenation of the gradients, in the flat layout (its padding zero)."""
     rows = torch.cat([g.reshape(self.agents, -1) for g in grads], dim=1)
-    flat = torch.stack([network.unpacked(row, self.network) for row in rows])
-    return self.grad_buffer().copy_(flat)
+    return torch.stack([network.unpacked(row, self.network) for row in rows])
 
 
 @torch.no_grad()

@@ -45,18 +45,6 @@ from lcbench.timing import Stopwatch
 
 CHECKPOINT_FORMAT = 2
 
-# Rows (agents x transitions per agent) of one pass of the networks in an update round on the
-# CPU: a round of K = 5 paper learners (batch 16) goes as passes of 2 and 3 agents, each
-# pass's forward and backward one after the other, so that conv2's windows (1.3 MB per agent)
-# and their gradient are still in the cache when the backward reads them. Measured 2026-12-25
-# on an AMD EPYC (1 MB L2 per core, 32 MB L3 shared), old and new path alternating in one
-# process: the round 0.82x at K = 5 (0.85-0.89x with a second learner busy on the other
-# core, as in a sweep), 0.81x at K = 6 (3 + 3), but 1.02-1.06x at K = 4 as 2 + 2, so up to 4
-# agents go in one pass. The published code's single-transition steps (1 row per agent, its
-# weights the bulk of the traffic) stay one pass. An agent's arithmetic does not depend on
-# which others share its pass, so passes change no bit (tests/test_agents_learner.py).
-PASS_ROWS = 64
-
 
 class Diverged(RuntimeError):
     """An agent's loss or weights stopped being finite; the message is one line."""
@@ -96,7 +84,6 @@ class DQNLearner:
         self.updates = [0] * k  # gradient steps
         self.decisions = [0] * k
         self.target_counter = [0] * k  # rounds (decisions with updates) since the last copy
-        self._passes: dict[int, list[tuple[slice, StackedQNet, StackedQNet]]] = {}
 
     def __len__(self) -> int:
         return len(self.seeds)
@@ -186,51 +173,24 @@ class DQNLearner:
         values = (losses / steps).tolist()
         return {agent: values[agent] for agent in stepped}
 
-    def passes(self, rows: int) -> list[tuple[slice, StackedQNet, StackedQNet]]:
-        """(agents, online part, target part) of each pass over batches of `rows` transitions
-        per agent: groups of consecutive agents as equal as can be, at most PASS_ROWS rows
-        each on the CPU (see PASS_ROWS); one pass of the whole networks elsewhere."""
-        if rows not in self._passes:
-            k = len(self)
-            groups = 1 if self.device.type != "cpu" else math.ceil(k * rows / PASS_ROWS)
-            groups = max(1, min(k, groups))
-            if groups == 1:
-                self._passes[rows] = [(slice(None), self.online, self.target)]
-            else:
-                bounds = [k * g // groups for g in range(groups + 1)]
-                agents = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-                self._passes[rows] = [(s, self.online.part(s), self.target.part(s)) for s in agents]
-        return self._passes[rows]
-
     @torch.no_grad()
     def _targets(self, batch: Transitions) -> torch.Tensor:
         """TD(0) targets (K, B) of a drawn batch, from one pass of the target network (it does
         not change within a round, so a round's steps share it)."""
-        next_q = torch.cat(
-            [
-                target(batch.next_grid[agents], batch.next_ego[agents]).max(-1).values
-                for agents, _, target in self.passes(batch.action.shape[1])
-            ]
-        )
+        next_q = self.target(batch.next_grid, batch.next_ego).max(-1).values
         return td0_return_estimate(
             self.cfg.gamma, next_q, batch.reward, terminated=batch.terminated
         )
 
     def _step(self, batch: Transitions, target: torch.Tensor, ready: torch.Tensor) -> torch.Tensor:
-        """One gradient step of the ready agents on their batch, pass by pass into the one
-        gradient buffer, then one Adam step for all; each agent's loss (K,)."""
-        losses = []
-        for agents, online, _ in self.passes(batch.action.shape[1]):
-            q = online(batch.grid[agents], batch.ego[agents])
-            q = q.gather(-1, batch.action[agents].unsqueeze(-1)).squeeze(-1)
-            loss = distance_loss(q, target[agents], "l2").mean(-1)  # each agent's batch mean
-            learning = ready[agents]
-            if bool(learning.any()):
-                grads = torch.autograd.grad(loss[learning].sum(), list(online.params.values()))
-                online.flat_grad(grads)
-            losses.append(loss.detach())
-        self.adam.step(self.online.grad_buffer(), ready)
-        return torch.cat(losses)
+        """One gradient step of the ready agents on their batch; each agent's loss (K,)."""
+        q = self.online(batch.grid, batch.ego)
+        q = q.gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
+        loss = distance_loss(q, target, "l2").mean(-1)  # (K,): each agent's mean over its batch
+        params = list(self.online.params.values())
+        grads = torch.autograd.grad(loss[ready].sum(), params)
+        self.adam.step(self.online.flat_grad(grads), ready)
+        return loss.detach()
 
     def finite(self, agent: int) -> bool:
         return bool(torch.isfinite(self.online.flat[agent]).all())

@@ -519,32 +519,15 @@ class StackedQNet:
                 view.copy_(g)
         return self._grad
 
-    def grad_buffer(self) -> torch.Tensor:
-        """The (K, row_width) gradient buffer, allocated on first use: `flat_grad`'s result,
-        also where the parts' (`part`) gradients go."""
+    def _grad_views(self) -> list[torch.Tensor]:
+        """The gradient buffer (allocated on first use) as one view per parameter."""
         if self._grad is None:
             self._grad = torch.zeros_like(self.flat, requires_grad=False)
-        return self._grad
-
-    def _grad_views(self) -> list[torch.Tensor]:
-        """The gradient buffer as one view per parameter."""
-        if not self._views:
-            grad = self.grad_buffer()
+            self._views = []
             for _, shape, offset in slots(self.network):
-                view = grad[:, offset : offset + math.prod(shape)].view(self.agents, *shape)
+                view = self._grad[:, offset : offset + math.prod(shape)].view(self.agents, *shape)
                 self._views.append(view)
         return self._views
-
-    def part(self, agents: slice) -> StackedQNet:
-        """Agents `agents` (consecutive) as a network of their own on the same memory: their
-        rows of the parameters and of the gradient buffer. Each agent's arithmetic does not
-        depend on which others share a pass, so a part computes what the whole does for them."""
-        part = StackedQNet(
-            self.flat[agents], self.requires_grad, self.network, self.precision, self.kernels
-        )
-        if self.requires_grad:
-            part._grad = self.grad_buffer()[agents]
-        return part
 
     @property
     def agents(self) -> int:
