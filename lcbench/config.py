@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from lcbench.checks import check_fields, choice, fail, number
 from lcbench.env.config import TRAFFIC_CORES, EnvConfig, check_env_config
 from lcbench.errors import ConfigError
-from lcbench.names import KERNELS, METHODS, NETWORKS, PRECISIONS
+from lcbench.names import KERNELS, LEARNING_METHODS, METHODS, NETWORKS, PRECISIONS
 
 EPSILON_SCHEDULES = ("report", "staged")
 DEVICES = ("cpu", "cuda")
@@ -107,6 +107,10 @@ class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     seed: int = number(0, 0, MAX_SEED)
     seeds: list[int] = field(default_factory=list)  # train these seeds together (each a run)
+    # Other configurations whose seeds train in this job too, each as one override of this one
+    # ("method=rule_dqn"): the sweeper's pooled jobs (hydra.sweeper.pool); the pipeline composes
+    # them, `pool_mismatch` says which may share a job.
+    pool: list[str] = field(default_factory=list)
     threads: int = number(1, 1, 256, doc="torch threads of one job")
     device: str = choice("cpu", DEVICES)  # where the learner's tensors live
     progress: bool = True
@@ -166,6 +170,9 @@ def validate(cfg: Config) -> Config:
             fail("seeds", cfg.seeds, f"expected seeds in [0, {MAX_SEED}]")
     if len(set(cfg.seeds)) != len(cfg.seeds):
         fail("seeds", cfg.seeds, "a seed appears twice")
+    for member in cfg.pool:
+        if not isinstance(member, str) or not re.fullmatch(r"[\w.]+=\S+", member):
+            fail("pool", cfg.pool, "expected overrides of one key each, such as 'method=rule_dqn'")
     check_name("tracking.experiment", cfg.tracking.experiment)
     if cfg.tracking.parent_run_id is not None:
         check_name("tracking.parent_run_id", cfg.tracking.parent_run_id)
@@ -196,9 +203,37 @@ def env_under_test(cfg: Config) -> EnvConfig:
     return cfg.env if core is None else dataclasses.replace(cfg.env, traffic_core=core)
 
 
+# What the agents of one job may differ in besides their seed: their method (among the
+# learning ones: one learner, then greedy test laps for all) and the ego's side of the env
+# (its reward and the rule filter on its lane changes). Everything else is the job's: one
+# learner trains them all and one traffic core moves their laps on one road.
+POOLED_ENV_FIELDS = ("reward", "reward_overrides", "rules")
+
+
+def pool_mismatch(cfgs: list[Config]) -> str | None:
+    """Why `cfgs` cannot be the agents of one job (the first key they differ in that a job's
+    agents share, as one line), or None."""
+    first = cfgs[0]
+    for cfg in cfgs[1:]:
+        for f in dataclasses.fields(Config):
+            if f.name in ("seed", "seeds", "pool", "method", "env"):
+                continue
+            if getattr(cfg, f.name) != getattr(first, f.name):
+                return f"the agents of one job share {f.name}; these differ in it"
+        for f in dataclasses.fields(EnvConfig):
+            if f.name not in POOLED_ENV_FIELDS and getattr(cfg.env, f.name) != getattr(
+                first.env, f.name
+            ):
+                return f"the agents of one job share env.{f.name}; these differ in it"
+        learning = {cfg.method.name, first.method.name} <= set(LEARNING_METHODS)
+        if cfg.method.name != first.method.name and not learning:
+            return "the agents of one job share a method unless all learn; these differ in it"
+    return None
+
+
 def per_seed(cfg: Config) -> list[Config]:
     """The config of each run a job makes: one per seed of `seeds` (or just `seed`)."""
-    return [dataclasses.replace(cfg, seed=s, seeds=[]) for s in (cfg.seeds or [cfg.seed])]
+    return [dataclasses.replace(cfg, seed=s, seeds=[], pool=[]) for s in (cfg.seeds or [cfg.seed])]
 
 
 __all__ = [
@@ -213,6 +248,7 @@ __all__ = [
     "TrainConfig",
     "env_under_test",
     "per_seed",
+    "pool_mismatch",
     "transfer_core",
     "validate",
 ]

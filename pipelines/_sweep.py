@@ -131,6 +131,10 @@ def job_labels(config: DictConfig) -> dict:
     try:
         seeds = list(config.seeds) or [config.seed]
         labels = {"method": config.method.name, "reward": config.env.reward, "seeds": seeds}
+        for member in config.get("pool") or []:  # a pooled job: method=dqn+rule_dqn
+            key, _, value = member.partition("=")
+            if key in labels:
+                labels[key] = f"{labels[key]}+{value}"
     except Exception:  # a point whose config is bad: its line says why it failed
         labels = {}
     return {**labels, "overrides": list(config.hydra.overrides.task)}
@@ -206,13 +210,12 @@ def what_it_did(record: dict) -> str:
     if record["status"] != "COMPLETED":
         return f"FAILED: {record.get('error', record['status'])} (log: {record['log']})"
     result = record.get("result") or {}
-    parts = []
-    if MEAN_SPEED in result:
-        parts.append(f"{result[MEAN_SPEED]:.1f} MPH")
-    if MEAN_LANE_CHANGES in result:
-        parts.append(f"{result[MEAN_LANE_CHANGES]:.1f} lane changes")
-    if SAFETY_RATE in result:
-        parts.append(f"safety {result[SAFETY_RATE]:.2f}")
+    members = result.get("members")
+    if members:  # a pooled job: each configuration's tests apart
+        said = [f"{m['label']} {_tests(m)}" for m in members if _tests(m)]
+        parts = ["; ".join(said)] if said else []
+    else:
+        parts = [_tests(result)] if _tests(result) else []
     if not result.get("tests") and result.get("ran", True):
         parts.append("trained (no test)")
     if result.get("copied"):
@@ -224,9 +227,24 @@ def what_it_did(record: dict) -> str:
     return ", ".join(parts)
 
 
+def _tests(result: dict) -> str:
+    """`43.1 MPH, 20.7 lane changes, safety 1.00` of a point's (or configuration's) tests."""
+    parts = []
+    if MEAN_SPEED in result:
+        parts.append(f"{result[MEAN_SPEED]:.1f} MPH")
+    if MEAN_LANE_CHANGES in result:
+        parts.append(f"{result[MEAN_LANE_CHANGES]:.1f} lane changes")
+    if SAFETY_RATE in result:
+        parts.append(f"safety {result[SAFETY_RATE]:.2f}")
+    return ", ".join(parts)
+
+
 def kind(overrides: list[str]) -> str:
-    """Points of one kind (the same method) are expected to take about as long."""
-    return next((o.partition("=")[2] for o in overrides if o.startswith("method=")), "")
+    """Points of one kind (the same method, pooled with the same others) are expected to take
+    about as long."""
+    method = next((o.partition("=")[2] for o in overrides if o.startswith("method=")), "")
+    pool = next((o for o in overrides if o.startswith("pool=")), "")
+    return f"{method} {pool}" if pool else method
 
 
 def eta_seconds(records: list[dict], plan: list[list[str]] | None, now: float) -> float | None:

@@ -73,22 +73,47 @@ def typed(cfg) -> ReproduceConfig:
     return reproduce_cfg
 
 
-def seeds_per_job(experiment: str, jobs: int) -> int:
-    """All seeds of a configuration in one job, unless that leaves fewer learning jobs than
-    parallel jobs: then as many seeds per job as keeps every core busy."""
+def _sweep_shape(experiment: str, jobs: int) -> tuple[int, int, list[str], int]:
+    """(seeds per configuration, configurations besides the method, the learning methods,
+    parallel jobs) of an experiment's sweep."""
     cfg = compose_config("config", [f"experiment={experiment}"], hydra=True)
     params = dict(cfg.hydra.sweeper.params or {})
     seeds = len(str(params.get("seed", "0")).split(","))
-    methods = str(params.get("method", cfg.method.name)).split(",")
+    methods = [m.strip() for m in str(params.get("method", cfg.method.name)).split(",")]
     configs = 1
     for key, values in params.items():
         if key not in ("seed", "method"):
             configs *= len(str(values).split(","))
-    learning = configs * sum(m.strip() in LEARNING_METHODS for m in methods)
     cores = os.cpu_count() or 1 if jobs == -1 else jobs
-    if learning == 0:
+    return seeds, configs, [m for m in methods if m in LEARNING_METHODS], cores
+
+
+def seeds_per_job(experiment: str, jobs: int) -> int:
+    """All seeds of a configuration in one job, unless that leaves fewer learning jobs than
+    parallel jobs: then as many seeds per job as keeps every core busy."""
+    seeds, configs, learning, cores = _sweep_shape(experiment, jobs)
+    if not learning:
         return 0
-    return max(1, min(seeds, math.ceil(seeds * learning / cores)))
+    return max(1, min(seeds, math.ceil(seeds * configs * len(learning) / cores)))
+
+
+# Agents of a pooled job at most, as far as measured to pay: K = 6 trained an agent-decision
+# in 0.87x the CPU of K = 3; K = 10 against K = 5 was inconclusive, its pairs 0.63-1.06x
+# (alternating training runs, 2026-12-25; README, Speed).
+POOLED_AGENTS = 6
+
+
+def pooled_methods(experiment: str, jobs: int) -> list[str]:
+    """The learning methods whose runs of a configuration share one job: all of them where
+    that makes jobs of at most POOLED_AGENTS agents that still keep every core busy, else
+    none."""
+    seeds, configs, learning, cores = _sweep_shape(experiment, jobs)
+    per_job = seeds_per_job(experiment, jobs)
+    if len(learning) < 2 or per_job * len(learning) > POOLED_AGENTS:
+        return []
+    if configs * math.ceil(seeds / per_job) < cores:
+        return []
+    return learning
 
 
 def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
@@ -100,6 +125,12 @@ def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
     if per_job is None:
         per_job = seeds_per_job(experiment, cfg.jobs)
     command.append(f"hydra.sweeper.seeds_per_job={per_job}")
+    pool = cfg.pool_methods
+    methods = pooled_methods(experiment, cfg.jobs) if pool is None else []
+    if pool:
+        methods = list(LEARNING_METHODS)
+    if methods:
+        command.append(f"hydra.sweeper.pool=[{','.join(repr(f'method={m}') for m in methods)}]")
     return command + list(cfg.train_overrides)
 
 

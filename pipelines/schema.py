@@ -40,6 +40,9 @@ class ReproduceConfig:
     )
     jobs: int = -1  # parallel training jobs (joblib); -1: one per core
     seeds_per_job: int | None = None  # seeds trained together per job; None: all (cores busy)
+    # a configuration's learning methods in one job (hydra.sweeper.pool); None: where that
+    # still keeps every core busy
+    pool_methods: bool | None = None
     launcher: str = "joblib"  # any conf/hydra/launcher option, e.g. submitit_slurm
     train_overrides: list[str] = field(default_factory=list)  # added to every sweep point
     # first, the committed results (results/runs) the store lacks: a clone resumes from them

@@ -114,6 +114,47 @@ def test_a_seed_trained_beside_others_gives_what_it_gives_alone():
     assert torch.equal(resumed.online.flat[1], alone.online.flat[0])
 
 
+def _pooled(cfg: Config, method: str, reward: str) -> Config:
+    cfg.method.name, cfg.env.reward = method, reward
+    cfg.env.rules.enabled = method == "rule_dqn"
+    return cfg
+
+
+def test_agents_of_other_methods_and_rewards_in_one_job_give_what_they_give_alone():
+    """DQN with the paper's reward and rule-based DQN with another reward, one learner and one
+    traffic core: each agent's records and weights are bitwise those it gets alone."""
+    dqn = _pooled(_cfg(seed=5), "dqn", "paper")
+    rule_dqn = _pooled(_cfg(seed=5), "rule_dqn", "no_lane_change_cost")
+    pooled, together, _, timings = _train([dqn, rule_dqn])
+    for agent, cfg in enumerate((dqn, rule_dqn)):
+        alone, (records,), _, _ = _train([cfg])
+        assert together[agent] == records
+        assert torch.equal(pooled.online.flat[agent], alone.online.flat[0])
+        assert torch.equal(pooled.target.flat[agent], alone.target.flat[0])
+    assert together[0] != together[1]  # the same seed and traffic, other rewards and rules
+    assert [t["agents"] for t in timings] == [2, 2]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda c: setattr(c.agent, "lr", 0.01), "share agent"),
+        (lambda c: setattr(c.env, "traffic_density", 20.0), "share env.traffic_density"),
+        (lambda c: setattr(c.method, "name", "keep_lane"), "share a method unless all learn"),
+    ],
+)
+def test_a_job_refuses_agents_that_do_not_share_its_learner_road_or_traffic(change, message):
+    from lcbench.config import pool_mismatch
+    from lcbench.errors import ConfigError
+
+    other = _cfg(seed=6)
+    change(other)
+    assert message in pool_mismatch([_cfg(seed=5), other])
+    with pytest.raises(ConfigError, match=message):
+        train_dqn([_cfg(seed=5), other], lambda *_: None, progress=False)
+    assert pool_mismatch([_cfg(seed=5), _pooled(_cfg(seed=6), "rule_dqn", "speed_only")]) is None
+
+
 @pytest.mark.parametrize("slot", [0, 1, 2])
 def test_the_code_learners_seed_gives_what_it_gives_alone_in_every_slot(slot):
     """The published code's update shape (16 steps of one transition per decision): its

@@ -13,6 +13,7 @@ from lcbench.agents import network
 from lcbench.agents.evaluate import run_episodes
 from lcbench.agents.policies import BASELINES
 from lcbench.config import Config, env_under_test
+from lcbench.errors import ConfigError
 from lcbench.names import GIT_COMMIT_TAG
 from lcbench.report.data import _test_cost
 from lcbench.stages import evaluate_stage, evaluate_stages, train_stage
@@ -210,6 +211,48 @@ def test_a_baselines_seeds_test_together_each_as_alone(store):
     for cfg, test in zip(cfgs, tests, strict=True):
         assert test.records == run_episodes(cfg.env, BASELINES["mobil"], cfg.seed, 2, False)
     assert tests[0].records != tests[1].records
+
+
+def test_a_job_of_two_methods_and_rewards_trains_and_tests_each_run_as_alone(store, tmp_path):
+    """DQN (paper reward) and rule-based DQN (speed_only) of one seed in one job: each train
+    run is its own config's (hash, method, reward) with the metric history it has trained in a
+    job of its own; their test laps, driven together, each give that run's laps alone."""
+    client, exp_id = store
+    dqn, rule_dqn = seeds_of("dqn", seeds=(0,), episodes=2)[0], small("rule_dqn")
+    rule_dqn.env.rules.enabled, rule_dqn.env.reward = True, "speed_only"
+    rule_dqn.env.lap_length_m, rule_dqn.test.episodes = dqn.env.lap_length_m, 2
+    cfgs = [dqn, rule_dqn]
+    labels = [tracking.run_labels(c) for c in cfgs]
+    trains = train_stages(cfgs, client, exp_id, labels, progress=False)
+    assert [t.status for t in trains] == ["finished", "finished"]
+    other = tracking.connect(f"sqlite:///{tmp_path / 'alone.db'}")
+    other_exp = tracking.ensure_experiment(other, "alone", f"sqlite:///{tmp_path / 'alone.db'}")
+    for cfg, label, train in zip(cfgs, labels, trains, strict=True):
+        run = client.get_run(train.run_id)
+        assert run.data.tags["lcbench.config_hash"] == tracking.config_hash(cfg)
+        assert run.data.params["method.name"] == cfg.method.name
+        assert run.data.params["env.reward"] == cfg.env.reward
+        (alone,) = train_stages([cfg], other, other_exp, [label], progress=False)
+        assert _histories(client, train.run_id) == _histories(other, alone.run_id)
+    assert _histories(client, trains[0].run_id) != _histories(client, trains[1].run_id)
+    ids = [t.run_id for t in trains]
+    tests = evaluate_stages(cfgs, client, exp_id, labels, ids, progress=False)
+    for cfg, test, train_id in zip(cfgs, tests, ids, strict=True):
+        make = policy_factory(cfg, client, train_id)
+        assert test.records == run_episodes(env_under_test(cfg), make, cfg.seed, 2, False)
+        assert client.get_run(test.run_id).data.params["env.reward"] == cfg.env.reward
+
+
+def test_a_job_refuses_agents_of_other_traffic_before_opening_a_run(store):
+    client, exp_id = store
+    cfgs = seeds_of("dqn", seeds=(0, 1))
+    cfgs[1].env.traffic_density = 20.0
+    labels = [tracking.run_labels(c) for c in cfgs]
+    with pytest.raises(ConfigError, match="share env.traffic_density"):
+        train_stages(cfgs, client, exp_id, labels, progress=False)
+    with pytest.raises(ConfigError, match="share env.traffic_density"):
+        evaluate_stages(cfgs, client, exp_id, labels, [None, None], progress=False)
+    assert client.search_runs([exp_id]) == []
 
 
 def test_new_runs_started_together_wait_once_for_rivals(store, monkeypatch):

@@ -63,6 +63,7 @@ class LcbenchOptunaConf:
     grid: dict[str, str] | None = None  # one study per combination
     params: dict[str, str] | None = None  # the search space and fixed values
     seeds_per_job: int = 0  # ignored (pipelines.reproduce sets it): a trial is one job
+    pool: list[str] | None = None  # ignored likewise: a trial's configuration is one
 
 
 ConfigStore.instance().store(
@@ -131,6 +132,7 @@ class OptunaSweeper(Sweeper):
         grid: dict[str, str] | None = None,
         params: dict[str, str] | None = None,
         seeds_per_job: int = 0,
+        pool: list[str] | None = None,
     ) -> None:
         if n_trials < 1 or n_jobs < 1:
             raise ValueError(f"hydra.sweeper: n_trials={n_trials}, n_jobs={n_jobs}: must be >= 1")

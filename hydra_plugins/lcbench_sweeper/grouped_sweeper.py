@@ -7,6 +7,12 @@ seeds together in one process, each as its own MLflow run with results that do n
 the grouping. With `seeds_per_job=1` (the default) every point is its own job, as with the
 basic sweeper.
 
+`pool` (overrides such as `method=dqn` and `method=rule_dqn`) also merges the points that
+differ only in which of those overrides they carry (and in seed), when their seeds are the
+same: the job carries the first one's and `pool=['method=rule_dqn']`, and its seeds train
+for every one of them in one process (K = seeds x configurations; lcbench refuses
+configurations that cannot share a learner and a road, `lcbench.config.pool_mismatch`).
+
     python -m pipelines.train --multirun experiment=paper_table hydra.sweeper.seeds_per_job=5
 """
 # No `from __future__ import annotations`: Hydra imports plugins without registering the module,
@@ -27,6 +33,7 @@ class LcbenchSweeperConf:
     max_batch_size: int | None = None
     params: dict[str, str] | None = None
     seeds_per_job: int = 1  # 0: every seed of a configuration in one job
+    pool: list[str] | None = None  # overrides whose configurations share jobs (see above)
 
 
 ConfigStore.instance().store(
@@ -37,26 +44,44 @@ ConfigStore.instance().store(
 PLAN_FILE = ".lcbench_plan.json"
 
 
-def group_seeds(jobs: list[list[str]], seeds_per_job: int) -> list[list[str]]:
+def group_seeds(
+    jobs: list[list[str]], seeds_per_job: int, pool: list[str] | None = None
+) -> list[list[str]]:
     """Merge jobs that differ only in their `seed=` override into jobs of `seeds_per_job`
-    seeds (0: all), in the order the jobs came; other jobs are kept as they are."""
-    if seeds_per_job == 1:
+    seeds (0: all), in the order the jobs came, and, with `pool`, those that differ only in
+    which of its overrides they carry and have the same seeds; other jobs are kept as they
+    are."""
+    pooled = set(pool or [])
+    if seeds_per_job == 1 and not pooled:
         return jobs
-    groups: dict[tuple[str, ...], list[str]] = {}
+    groups: dict[tuple[str, ...], dict[str, tuple[list[str], list[str]]]] = {}
     for job in jobs:
         seeds = [o.split("=", 1)[1] for o in job if o.startswith("seed=")]
-        rest = tuple(o for o in job if not o.startswith("seed="))
-        groups.setdefault(rest, []).extend(seeds)
+        member = next((o for o in job if o in pooled), "")
+        rest = tuple(o for o in job if not o.startswith("seed=") and o != member)
+        own = [o for o in job if not o.startswith("seed=")]
+        groups.setdefault(rest, {}).setdefault(member, (own, []))[1].extend(seeds)
     out = []
-    for rest, seeds in groups.items():
-        if not seeds:
-            out.append(list(rest))
+    for members in groups.values():
+        seed_lists = {tuple(seeds) for _, seeds in members.values()}
+        if len(members) > 1 and len(seed_lists) == 1 and "" not in members:
+            (own, seeds), *others = members.values()
+            extra = ",".join(f"'{member}'" for member in list(members)[1:])
+            out += _chunks(own, seeds, seeds_per_job, [f"pool=[{extra}]"])
             continue
-        size = seeds_per_job or len(seeds)
-        for i in range(0, len(seeds), size):
-            chunk = seeds[i : i + size]
-            out.append([*rest, f"seed={chunk[0]}", f"seeds=[{','.join(chunk)}]"])
+        for own, seeds in members.values():
+            out += _chunks(own, seeds, seeds_per_job, [])
     return out
+
+
+def _chunks(own: list[str], seeds: list[str], seeds_per_job: int, extra: list[str]):
+    if not seeds:
+        return [own + extra]
+    size = seeds_per_job or len(seeds)
+    return [
+        [*own, f"seed={seeds[i]}", f"seeds=[{','.join(seeds[i : i + size])}]", *extra]
+        for i in range(0, len(seeds), size)
+    ]
 
 
 class GroupedSweeper(BasicSweeper):
@@ -65,17 +90,19 @@ class GroupedSweeper(BasicSweeper):
         max_batch_size: int | None,
         params: dict[str, str] | None = None,
         seeds_per_job: int = 1,
+        pool: list[str] | None = None,
     ) -> None:
         super().__init__(max_batch_size=max_batch_size, params=params)
         if seeds_per_job < 0:
             raise ValueError(f"hydra.sweeper.seeds_per_job={seeds_per_job}: must be >= 0")
         self.seeds_per_job = seeds_per_job
+        self.pool = list(pool or [])
 
     def split_arguments(  # an instance method here: it needs seeds_per_job
         self, overrides: list[Override], max_batch_size: int | None
     ) -> list[list[list[str]]]:
         (jobs,) = BasicSweeper.split_arguments(overrides, None)
-        jobs = group_seeds(jobs, self.seeds_per_job)
+        jobs = group_seeds(jobs, self.seeds_per_job, self.pool)
         config = getattr(self, "config", None)  # set by setup(), i.e. in a sweep
         if config is not None:
             sweep_dir = Path(config.hydra.sweep.dir)

@@ -38,8 +38,9 @@ from lcbench.agents.epsilon import Epsilon
 from lcbench.agents.network import LaneChangeQNet, StackedQNet, make_actor, packed, unpacked
 from lcbench.agents.optim import StackedAdam
 from lcbench.agents.replay import ROW_DTYPE, StackedMemory, Transitions
-from lcbench.config import AgentConfig, Config
+from lcbench.config import AgentConfig, Config, pool_mismatch
 from lcbench.env.laps import make_laps
+from lcbench.errors import ConfigError
 from lcbench.names import EPISODE_INFO
 from lcbench.timing import Stopwatch
 
@@ -292,14 +293,19 @@ def train_dqn(
     on_done: DoneFn | None = None,
     watch: Stopwatch | None = None,
 ) -> tuple[DQNLearner, list[list[dict]], list[dict]]:
-    """Train one agent per config (the configs differ in their seed only) for
-    `train.episodes` each; returns (learner, episode records and timing per agent).
+    """Train one agent per config for `train.episodes` each; returns (learner, episode
+    records and timing per agent). The configs differ in their seed, and may differ in their
+    method and the ego's reward and rules (`lcbench.config.pool_mismatch`): each lap is driven
+    with its agent's env config, on one road and one traffic core.
     `watch` (the bench's) receives the job's time by part (`PARTS`).
 
     `resumes[k]` is agent k's checkpoint from an earlier call: it continues at the episode
     after it, from the same networks, memories, counters and random streams, so it produces
     exactly the episodes the uninterrupted run would have.
     """
+    mismatch = pool_mismatch(cfgs)
+    if mismatch is not None:
+        raise ConfigError(mismatch)
     base, k_agents = cfgs[0], len(cfgs)
     resumes = resumes or [None] * k_agents
     learner = DQNLearner(base.agent, [c.seed for c in cfgs], base.device)
@@ -328,7 +334,7 @@ def train_dqn(
     with watch("total"):
         active = [e < episodes for e in episode]
         with watch("simulation"):
-            laps = make_laps(base.env, learner.seeds, "train")
+            laps = make_laps([c.env for c in cfgs], learner.seeds, "train")
             obs = [laps.reset(a, episode[a])[0] if active[a] else None for a in range(k_agents)]
         bar = tqdm(
             total=episodes * k_agents,

@@ -30,16 +30,30 @@ def episode_seed(run_seed: int, stage: str, episode: int) -> int:
 Step = tuple[dict, float, bool, bool, dict]
 
 
-class LoopedLaps:
-    """K `LaneChangeEnv`s, lap k reset with `episode_seed(seeds[k], stage, episode)`."""
+EnvConfigs = EnvConfig | Sequence[EnvConfig]
 
-    def __init__(self, env_cfg: EnvConfig, seeds: Sequence[int], stage: str) -> None:
+
+def per_lap(env_cfg: EnvConfigs, laps: int) -> list[EnvConfig]:
+    """Each lap's env config: one for all, or one per lap (laps of one job may differ in the
+    ego's reward and rules, `lcbench.config.POOLED_ENV_FIELDS`)."""
+    if isinstance(env_cfg, EnvConfig):
+        return [env_cfg] * laps
+    if len(env_cfg) != laps:
+        raise ValueError(f"{len(env_cfg)} env configs for {laps} laps")
+    return list(env_cfg)
+
+
+class LoopedLaps:
+    """K `LaneChangeEnv`s, lap k reset with `episode_seed(seeds[k], stage, episode)`, each with
+    its env config (`env_cfg`: one for all laps, or one per lap)."""
+
+    def __init__(self, env_cfg: EnvConfigs, seeds: Sequence[int], stage: str) -> None:
         from lcbench.env import ENV_ID
 
         self.seeds, self.stage = list(seeds), stage
         self.envs = [
-            gym.make(ENV_ID, config=env_cfg.as_dict(), disable_env_checker=True).unwrapped
-            for _ in self.seeds
+            gym.make(ENV_ID, config=c.as_dict(), disable_env_checker=True).unwrapped
+            for c in per_lap(env_cfg, len(self.seeds))
         ]
 
     def __len__(self) -> int:
@@ -63,13 +77,14 @@ class FastLapsEnv(LoopedLaps):
     (act, reward, info), and every simulation step moves all laps still in their decision
     period in the same numpy calls. Needs `traffic_core: fast`."""
 
-    def __init__(self, env_cfg: EnvConfig, seeds: Sequence[int], stage: str) -> None:
+    def __init__(self, env_cfg: EnvConfigs, seeds: Sequence[int], stage: str) -> None:
         from highway_env.road.road import Road
 
         from lcbench.env.ego import MPH
         from lcbench.env.fast_traffic import FastLaps
 
         super().__init__(env_cfg, seeds, stage)
+        env_cfg = per_lap(env_cfg, len(self.seeds))[0]  # the road and clock are every lap's
         first = self.envs[0]
         road = Road(network=first._road_network(env_cfg.speed_limit_mph * MPH))
         self.core = FastLaps(len(self.envs), road)
@@ -102,17 +117,19 @@ def joint_laps(env_cfg: EnvConfig) -> bool:
     return env_cfg.traffic_core != "sumo"
 
 
-def make_laps(env_cfg: EnvConfig, seeds: Sequence[int], stage: str) -> LoopedLaps:
-    """The fastest laps for this config: one fast core for all laps, else looped envs.
+def make_laps(env_cfg: EnvConfigs, seeds: Sequence[int], stage: str) -> LoopedLaps:
+    """The fastest laps for this config (or these, one per lap): one fast core for all laps,
+    else looped envs.
 
     `traffic_core: sumo` drives one lap per process: libsumo runs one simulation per process
     (`lcbench.env.sumo_traffic`), so more laps are refused here, in one line, before any env
     is made."""
-    if not joint_laps(env_cfg) and len(seeds) > 1:
+    first = per_lap(env_cfg, len(seeds))[0]
+    if not joint_laps(first) and len(seeds) > 1:
         raise ConfigError(
             f"traffic_core=sumo runs one lap per process (libsumo), got {len(seeds)} seeds "
             "in one job; use seeds_per_job 1 (or one seed per run)"
         )
-    if env_cfg.traffic_core == "fast":
+    if first.traffic_core == "fast":
         return FastLapsEnv(env_cfg, seeds, stage)
     return LoopedLaps(env_cfg, seeds, stage)

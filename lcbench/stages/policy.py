@@ -95,7 +95,7 @@ def q_network_state_of(client: MlflowClient, run_id: str) -> dict:
 
 
 class LapsPolicies:
-    """The policies of test laps of the seeds of one method (`cfgs` differ in the seed only),
+    """The policies of test laps of the agents of one job (one method, or learning ones only),
     loaded up front (a missing train run or model fails before any test run starts)."""
 
     def __init__(
@@ -105,7 +105,7 @@ class LapsPolicies:
         self.states: list[dict] = []
         if self.method in LEARNING_METHODS:
             for cfg, train_run_id in zip(cfgs, train_run_ids, strict=True):
-                _require(train_run_id, self.method, cfg.seed)
+                _require(train_run_id, cfg.method.name, cfg.seed)
                 self.states.append(q_network_state_of(client, train_run_id))
 
     def joint(self, indices: list[int]) -> Callable[[list], LapsPolicy]:

@@ -16,8 +16,9 @@ from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
 from lcbench.agents.evaluate import run_laps, summarize
-from lcbench.config import Config, env_under_test, transfer_core
+from lcbench.config import Config, env_under_test, pool_mismatch, transfer_core
 from lcbench.env.laps import episode_seed, joint_laps, make_laps
+from lcbench.errors import ConfigError
 from lcbench.names import EPISODE_METRICS, PERF_PREFIX, TAGS, TEST_LAP_ARTIFACT, TEST_SUMMARIES
 from lcbench.process import configure_process
 from lcbench.stages.common import StageResult, close_on_error, note_reuse
@@ -74,10 +75,14 @@ def evaluate_stages(
     train_run_ids: list[str | None],
     progress: bool = True,
 ) -> list[StageResult]:
-    """Greedy test episodes of the seeds of one config (`cfgs` differ in the seed only), each
-    seed's as its own run, of its trained run (`train_run_ids`) or of a non-learning method.
-    Their laps are driven together (one traffic core, one forward pass of all networks) and
-    give each seed what its laps give alone (tested); SUMO tests seed by seed."""
+    """Greedy test episodes of the agents of one job (`cfgs` differ in the seed, and may in
+    what `lcbench.config.pool_mismatch` allows), each agent's as its own run, of its trained
+    run (`train_run_ids`) or of a non-learning method. Their laps are driven together (one
+    traffic core, one forward pass of all networks, each lap with its agent's env config) and
+    give each agent what its laps give alone (tested); SUMO tests seed by seed."""
+    mismatch = pool_mismatch(cfgs)
+    if mismatch is not None:  # before any run is opened
+        raise ConfigError(mismatch)
     if len(cfgs) > 1 and not joint_laps(env_under_test(cfgs[0])):
         return [
             evaluate_stages([c], client, experiment_id, [lab], [t], progress)[0]
@@ -116,7 +121,7 @@ def evaluate_stages(
         seeds = [cfgs[todo[k]].seed for k in driven]
         watch = Stopwatch()
         with watch("laps"):
-            laps = make_laps(env_under_test(cfgs[0]), seeds, "test")
+            laps = make_laps([env_under_test(cfgs[todo[k]]) for k in driven], seeds, "test")
             try:
                 policy = policies.joint(driven)
                 laps_records = run_laps(laps, policy, cfgs[0].test.episodes, progress)

@@ -19,7 +19,7 @@ from mlflow.tracking import MlflowClient
 from lcbench import tracking
 from lcbench.agents.dqn import train_dqn
 from lcbench.agents.network import precision_warning
-from lcbench.config import Config
+from lcbench.config import Config, pool_mismatch
 from lcbench.env.laps import joint_laps
 from lcbench.env.reward import (
     INERT_WHILE_ZERO,
@@ -28,7 +28,7 @@ from lcbench.env.reward import (
     reward_params,
     same_rewards,
 )
-from lcbench.errors import first_line
+from lcbench.errors import ConfigError, first_line
 from lcbench.names import (
     COPIED_FROM_TAG,
     EPISODE_METRICS,
@@ -249,8 +249,12 @@ def train_stages(
     progress: bool = True,
     warn: bool = True,
 ) -> list[StageResult]:
-    """Train the seeds of one config (`cfgs` differ in `seed` only), each as its own run.
+    """Train the agents of one job (`cfgs` differ in `seed`, and may in what
+    `lcbench.config.pool_mismatch` allows), each as its own run.
     `warn`: say it before training if the precision will be slow here (once per call)."""
+    mismatch = pool_mismatch(cfgs)
+    if mismatch is not None:  # before any run is opened
+        raise ConfigError(mismatch)
     if cfgs[0].method.name not in LEARNING_METHODS:
         return [StageResult(None, "not_applicable") for _ in cfgs]
     if len(cfgs) > 1 and not joint_laps(cfgs[0].env):  # SUMO: one lap at a time, seed by seed

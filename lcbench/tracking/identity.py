@@ -37,6 +37,7 @@ PACKAGES = (
 # Keys that change how a run is executed or recorded but not what it computes.
 NOT_HASHED = (
     "seeds",  # how seeds are grouped into jobs: a run's results do not depend on it
+    "pool",  # nor on which configurations share its job
     "tracking",
     "progress",
     "experiment_name",
