@@ -105,7 +105,9 @@ def test_interleaved_rounds_time_each_learner_and_k_in_alternating_blocks(bench_
             times = re.fullmatch(r"reference (\S+) ms, fused (\S+) ms: (\S+)x", line.group(2))
             reference, fused, ratio = (float(v) for v in times.groups())
             assert reference > 0 and fused > 0
-            assert ratio == pytest.approx(fused / reference, abs=2e-3)
+            # the times are printed to 0.01 ms, the ratio (of the unrounded times) to 0.001
+            rounding = fused / reference * (0.005 / fused + 0.005 / reference) + 0.0005
+            assert abs(ratio - fused / reference) <= rounding + 1e-9
 
 
 def test_interleaved_rounds_count_rounds_by_gradient_steps_one_time_per_block():
