@@ -103,12 +103,14 @@ def seeds_per_job(experiment: str, jobs: int) -> int:
 POOLED_AGENTS = 6
 
 
-def pooled_methods(experiment: str, jobs: int) -> list[str]:
+def pooled_methods(experiment: str, jobs: int, per_job: int | None = None) -> list[str]:
     """The learning methods whose runs of a configuration share one job: all of them where
     that makes jobs of at most POOLED_AGENTS agents that still keep every core busy, else
-    none."""
+    none. `per_job`: seeds per job (0: all; None: `seeds_per_job`'s choice)."""
     seeds, configs, learning, cores = _sweep_shape(experiment, jobs)
-    per_job = seeds_per_job(experiment, jobs)
+    if per_job is None:
+        per_job = seeds_per_job(experiment, jobs)
+    per_job = min(per_job or seeds, seeds)
     if len(learning) < 2 or per_job * len(learning) > POOLED_AGENTS:
         return []
     if configs * math.ceil(seeds / per_job) < cores:
@@ -125,10 +127,10 @@ def sweep_command(cfg: ReproduceConfig, experiment: str) -> list[str]:
     if per_job is None:
         per_job = seeds_per_job(experiment, cfg.jobs)
     command.append(f"hydra.sweeper.seeds_per_job={per_job}")
-    pool = cfg.pool_methods
-    methods = pooled_methods(experiment, cfg.jobs) if pool is None else []
-    if pool:
-        methods = list(LEARNING_METHODS)
+    if cfg.pool_methods is None:
+        methods = pooled_methods(experiment, cfg.jobs, per_job)
+    else:
+        methods = list(LEARNING_METHODS) if cfg.pool_methods else []
     if methods:
         command.append(f"hydra.sweeper.pool=[{','.join(repr(f'method={m}') for m in methods)}]")
     return command + list(cfg.train_overrides)

@@ -45,8 +45,7 @@ def job_configs(cfg: Config) -> list[Config]:
     cfgs = per_seed(cfg)
     if not cfg.pool:
         return cfgs
-    task = HydraConfig.get().overrides.task if HydraConfig.initialized() else []
-    own = [o for o in task if _key(o) not in ("pool", "seed", "seeds")]
+    own = [o for o in HydraConfig.get().overrides.task if _key(o) not in ("pool", "seed", "seeds")]
     for member in cfg.pool:
         overrides = [o for o in own if _key(o) != _key(member)] + [member]
         composed = to_config(compose_config("config", overrides))

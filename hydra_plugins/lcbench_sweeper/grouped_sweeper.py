@@ -65,7 +65,7 @@ def group_seeds(
     for members in groups.values():
         seed_lists = {tuple(seeds) for _, seeds in members.values()}
         if len(members) > 1 and len(seed_lists) == 1 and "" not in members:
-            (own, seeds), *others = members.values()
+            own, seeds = next(iter(members.values()))
             extra = ",".join(f"'{member}'" for member in list(members)[1:])
             out += _chunks(own, seeds, seeds_per_job, [f"pool=[{extra}]"])
             continue

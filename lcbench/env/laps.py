@@ -51,9 +51,10 @@ class LoopedLaps:
         from lcbench.env import ENV_ID
 
         self.seeds, self.stage = list(seeds), stage
+        self.env_cfgs = per_lap(env_cfg, len(self.seeds))
         self.envs = [
             gym.make(ENV_ID, config=c.as_dict(), disable_env_checker=True).unwrapped
-            for c in per_lap(env_cfg, len(self.seeds))
+            for c in self.env_cfgs
         ]
 
     def __len__(self) -> int:
@@ -84,7 +85,7 @@ class FastLapsEnv(LoopedLaps):
         from lcbench.env.fast_traffic import FastLaps
 
         super().__init__(env_cfg, seeds, stage)
-        env_cfg = per_lap(env_cfg, len(self.seeds))[0]  # the road and clock are every lap's
+        env_cfg = self.env_cfgs[0]  # the road and the clock are every lap's
         first = self.envs[0]
         road = Road(network=first._road_network(env_cfg.speed_limit_mph * MPH))
         self.core = FastLaps(len(self.envs), road)
