@@ -736,6 +736,7 @@ def sb3_throughput(
         return None
     import torch
     from stable_baselines3 import DQN
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
     from stable_baselines3.dqn.policies import DQNPolicy
     from torch import nn
@@ -800,6 +801,7 @@ def sb3_throughput(
         device="cpu",
         verbose=0,
     )
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default makes /tmp/SB3-<date>
     model.learn(total_timesteps=warm_decisions)  # fills the buffer; not timed
     train = model.train
 

@@ -121,6 +121,17 @@ def test_interleaved_rounds_count_rounds_by_gradient_steps_one_time_per_block():
     assert bench.format_interleaved([]) == []
 
 
+def test_the_sb3_peer_leaves_no_folder_behind(monkeypatch, tmp_path):
+    pytest.importorskip("stable_baselines3")
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3's default logger writes
+    base = bench_pipeline.learner_configs(bench_pipeline.load_config(TINY))["paper"]
+    peer = bench.sb3_throughput(base, decisions=4, warm_decisions=16)
+    assert peer.decisions == 4
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_the_sb3_peer_prints_when_installed(bench_text):
     pytest.importorskip("stable_baselines3")
     peer = bench_text.split("SB3 peer (")[1]
