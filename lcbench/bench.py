@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -887,18 +887,15 @@ def peer_rounds(
         _import_sb3()
     except ImportError:
         return None
-    keys = ["sb3", *(("paper", k) for k in agents)]
-    out = []
-    for index in range(rounds):
-        rates = {}
-        for key in keys if index % 2 == 0 else keys[::-1]:
-            if key == "sb3":
-                run = sb3_throughput(base, sb3_decisions, seed, warm_decisions)
-            else:
-                run = batched_training(base, key[1], decisions, seed, "paper", warm_decisions)
-            rates[key] = run.decisions_per_cpu_s
-        out.append(rates)
-    return PeerRounds(out)
+
+    def rate(key) -> float:
+        if key == "sb3":
+            run = sb3_throughput(base, sb3_decisions, seed, warm_decisions)
+        else:
+            run = batched_training(base, key[1], decisions, seed, "paper", warm_decisions)
+        return run.decisions_per_cpu_s
+
+    return PeerRounds(_alternating(["sb3", *(("paper", k) for k in agents)], rounds, rate))
 
 
 def format_peer_rounds(result: PeerRounds | None) -> list[str]:
@@ -1001,50 +998,66 @@ def format_kernels(results: list[BatchedThroughput], peer: PeerThroughput | None
 
 
 @dataclass
-class InterleavedRounds:
-    """One learner's update rounds with the reference and with the fused kernels, measured
-    in alternating blocks in one process: CPU ms per round of each block, by kernels."""
+class KernelRounds:
+    """One learner's training runs with the reference and with the fused kernels at one K,
+    in alternating rounds: each round's two `batched_training` measurements, by kernels."""
 
     learner: str  # paper or code
     agents: int
-    rounds_per_block: int
-    ms_per_round: dict[str, list[float]]  # KERNELS -> one value per block
+    runs: list[dict[str, BatchedThroughput]]  # one per round, KERNELS -> that round's run
 
-    def median(self, kernels: str) -> float:
-        return float(np.median(self.ms_per_round[kernels]))
+    def ratios(self, part: str | None = None) -> list[float]:
+        """Each round's fused CPU per agent-decision (of `part`, else all of it) over the
+        reference's."""
+        return [
+            r["fused"].cpu_ms_per_decision(part) / r["reference"].cpu_ms_per_decision(part)
+            for r in self.runs
+        ]
 
-    @property
-    def ratio(self) -> float:
-        """The fused round's median over the reference round's."""
-        return self.median("fused") / self.median("reference")
+    def ratio(self, part: str | None = None) -> float:
+        """The median over rounds of each round's ratio."""
+        return float(np.median(self.ratios(part)))
+
+    def median_ms(self, kernels: str, part: str | None = None) -> float:
+        return float(np.median([r[kernels].cpu_ms_per_decision(part) for r in self.runs]))
 
 
-def interleaved_rounds(
+def kernel_rounds(
     reference,
     fused,
     agents: int,
-    blocks: int,
-    block_steps: int,
+    rounds: int,
+    decisions: int,
     seed: int = 0,
     learner: str = "paper",
-    threads: int = 1,
-) -> InterleavedRounds:
-    """CPU time of update rounds with the AgentConfigs `reference` and `fused` (the same
-    learner but for `kernels`), one DQNLearner of each in this process on the same memories,
-    `blocks` blocks of ~`block_steps` gradient steps each, in ABBA order. Sections of a bench
-    run minutes apart, and this machine's speed drifts by more than the fused kernels' gain
-    between them; alternating blocks puts the drift on both alike."""
-    rounds = max(1, block_steps // reference.updates_per_decision)
-    with _process_threads(threads):
-        learners = _on_random_memories({"reference": reference, "fused": fused}, agents, seed)
-        for one in learners.values():  # warm: first calls allocate and compile
-            _round_ms(one, agents, rounds)
-        times: dict[str, list[float]] = {kernels: [] for kernels in learners}
-        for block in range(blocks):
-            order = ("reference", "fused") if block % 2 == 0 else ("fused", "reference")
-            for kernels in order:
-                times[kernels].append(_round_ms(learners[kernels], agents, rounds))
-    return InterleavedRounds(learner, agents, rounds, times)
+    warm_decisions: int = WARM_DECISIONS,
+) -> KernelRounds:
+    """`rounds` rounds of whole training runs (`batched_training`, `agents` seeds, `decisions`
+    each) with the Configs `reference` and `fused` (the same but for agent.kernels), in ABBA
+    order. Sections of a bench run minutes apart, and this machine's speed drifts by more than
+    the fused kernels' gain between them, so the two alternate; and they are whole training
+    runs, not update rounds back to back: those keep the networks, Adam's moments and the last
+    round's tensors in the caches, which training's laps evict between two rounds, and so
+    misjudged changes before (README, Speed)."""
+    configs = {"reference": reference, "fused": fused}
+    runs = _alternating(
+        list(configs),
+        rounds,
+        lambda kernels: batched_training(
+            configs[kernels], agents, decisions, seed, learner, warm_decisions
+        ),
+    )
+    return KernelRounds(learner, agents, runs)
+
+
+def _alternating(keys: list, rounds: int, measure: Callable) -> list[dict]:
+    """`rounds` rounds of `measure(key)` for every key, in ABBA order (the order reversed
+    every other round, so a drift within a round falls on both sides alike): one dict per
+    round, key -> what `measure` returned."""
+    out = []
+    for index in range(rounds):
+        out.append({key: measure(key) for key in (keys if index % 2 == 0 else keys[::-1])})
+    return out
 
 
 @contextlib.contextmanager
@@ -1140,21 +1153,20 @@ def format_probe(ms: float, when: str) -> str:
     )
 
 
-def format_interleaved(results: list[InterleavedRounds]) -> list[str]:
+def format_kernel_rounds(results: list[KernelRounds]) -> list[str]:
     if not results:
         return []
-    blocks = len(results[0].ms_per_round["reference"])
     lines = [
-        "Fused against reference kernels where the machine's drift cancels (one learner of each"
-        f" in this process on the same memories, {blocks} alternating blocks; median CPU ms of"
-        " one update round of all K agents):"
+        "Fused against reference kernels in alternating training runs (batched_training, as"
+        f" above, {len(results[0].runs)} rounds in ABBA order; medians of CPU ms per"
+        " agent-decision, and of the rounds' fused/reference ratios, whole and update):"
     ]
     for r in results:
+        each = ", ".join(f"{x:.3f}" for x in r.ratios())
         lines.append(
-            f"  {r.learner} learner K={r.agents} ({r.rounds_per_block}"
-            f" round{'s' if r.rounds_per_block != 1 else ''} a block):"
-            f" reference {r.median('reference'):.2f} ms, fused {r.median('fused'):.2f} ms:"
-            f" {r.ratio:.3f}x"
+            f"  {r.learner} learner K={r.agents}: reference {r.median_ms('reference'):.2f} ms,"
+            f" fused {r.median_ms('fused'):.2f} ms: {r.ratio():.3f}x (rounds: {each});"
+            f" update {r.ratio('update'):.3f}x"
         )
     return lines
 

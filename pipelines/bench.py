@@ -31,9 +31,10 @@ Measured in one run, printed as each part finishes:
   float32 at each K: an optional speed mode, reported apart (no goal counts it);
 - both learners with `agent.kernels=fused` beside their reference kernels at each K (and the
   paper learner's beside SB3): float32 with other rounding, reported apart from the goals;
-  then the same two pairs in alternating blocks of update rounds in one process
-  (`interleaved_agents`, `interleaved_blocks`, `block_steps`), which a few percent can be read
-  from: the sections above run minutes apart, and this machine's speed drifts between them.
+  then the same two pairs in `kernel_rounds` rounds of alternating training runs at each K of
+  `kernel_agents`, which a few percent can be read from: the sections above run minutes
+  apart, and this machine's speed drifts between them (whole runs, not update rounds back to
+  back, which keep the caches warm and misjudged changes before).
 Everything it measures is `lcbench.bench`. CPU time is this process's (time.process_time): on a
 shared machine the steadier figure; wall time is printed beside it.
 
@@ -124,21 +125,21 @@ def run(c: BenchConfig, out=print) -> None:
     out("\n".join(bench.format_goals(batched, peer, rounds)))
     out("\n".join(bench.format_precision(batched, native_bfloat16())))
     out("\n".join(bench.format_kernels(batched, peer)))
-    interleaved = [
-        bench.interleaved_rounds(
-            learners[base].agent,
-            learners[fused].agent,
+    kernels = [
+        bench.kernel_rounds(
+            learners[base],
+            learners[fused],
             k,
-            c.interleaved_blocks,
-            c.block_steps,
+            c.kernel_rounds,
+            c.batched_decisions if base == "paper" else c.code_decisions,
             c.seed,
             base,
-            c.train_threads,
+            c.warm_decisions,
         )
         for fused, base in bench.FUSED_LEARNERS.items()
-        for k in (c.interleaved_agents if c.interleaved_blocks > 0 else [])
+        for k in (c.kernel_agents if c.kernel_rounds > 0 else [])
     ]
-    out("\n".join(bench.format_interleaved(interleaved)))
+    out("\n".join(bench.format_kernel_rounds(kernels)))
     probe("end")
 
 

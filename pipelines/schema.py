@@ -77,11 +77,10 @@ class BenchConfig:
     sb3_decisions: int = 300  # SB3's DQN, after as many warm-up decisions
     peer_rounds: int = 5  # SB3 and lcbench alternated this many times for the goals; 0: skipped
     peer_agents: list[int] = field(default_factory=lambda: [1, 5])  # the K of those rounds
-    # fused against reference kernels in alternating blocks of ~block_steps gradient steps
-    # (16 rounds of the paper learner, 1 of the code learner), at each K; 0 blocks: skipped
-    interleaved_agents: list[int] = field(default_factory=lambda: [1, 5])
-    interleaved_blocks: int = 20
-    block_steps: int = 16
+    # fused against reference kernels in this many rounds of alternating training runs (as
+    # many decisions as the batched section's), at each K of kernel_agents; 0: skipped
+    kernel_rounds: int = 3
+    kernel_agents: list[int] = field(default_factory=lambda: [1, 5])
 
 
 @dataclass

@@ -24,9 +24,8 @@ TINY = [
     "code_decisions=2",
     "warm_decisions=40",
     "sb3_decisions=20",
-    "interleaved_agents=[1,2]",
-    "interleaved_blocks=2",
-    "block_steps=1",
+    "kernel_agents=[1,2]",
+    "kernel_rounds=2",
     "peer_rounds=2",
     "peer_agents=[1,2]",
 ]
@@ -75,7 +74,7 @@ def test_every_bench_section_prints(bench_text):
         "Fused kernels (agent.kernels=fused",
         "  paper_fused (paper learner):",
         "  code_fused (code learner):",
-        "Fused against reference kernels where the machine's drift cancels",
+        "Fused against reference kernels in alternating training runs",
     ):
         assert expected in text, expected
     assert "nan" not in text.split("DQN training")[1]
@@ -95,30 +94,39 @@ def test_every_bench_section_prints(bench_text):
         )
 
 
-def test_interleaved_rounds_time_each_learner_and_k_in_alternating_blocks(bench_text):
-    block = bench_text.split("Fused against reference kernels where")[1]
+def test_kernel_rounds_alternate_whole_training_runs_for_each_learner_and_k(bench_text):
+    block = bench_text.split("Fused against reference kernels in alternating training runs")[1]
+    assert "2 rounds in ABBA order" in block
     for learner in ("paper", "code"):
         for k in (1, 2):
-            line = re.search(rf"{learner} learner K={k} \((\d+) rounds? a block\): (.*)", block)
+            line = re.search(rf"{learner} learner K={k}: (.*)", block)
             assert line, (learner, k)
-            assert line.group(1) == "1"  # block_steps=1: one round, whatever the learner
-            times = re.fullmatch(r"reference (\S+) ms, fused (\S+) ms: (\S+)x", line.group(2))
-            reference, fused, ratio = (float(v) for v in times.groups())
-            assert reference > 0 and fused > 0
-            # the times are printed to 0.01 ms, the ratio (of the unrounded times) to 0.001
-            rounding = fused / reference * (0.005 / fused + 0.005 / reference) + 0.0005
-            assert abs(ratio - fused / reference) <= rounding + 1e-9
+            found = re.fullmatch(
+                r"reference (\S+) ms, fused (\S+) ms: (\S+)x \(rounds: (\S+), (\S+)\);"
+                r" update (\S+)x",
+                line.group(1),
+            )
+            assert found, line.group(1)
+            reference, fused, median, first, second, update = (float(v) for v in found.groups())
+            assert reference > 0 and fused > 0 and update > 0
+            assert median == pytest.approx((first + second) / 2, abs=1.5e-3)  # two rounds
 
 
-def test_interleaved_rounds_count_rounds_by_gradient_steps_one_time_per_block():
-    code = AgentConfig(network="keras_as_run", updates_per_decision=16)
-    result = bench.interleaved_rounds(code, code, 1, blocks=3, block_steps=32, learner="code")
-    assert result.rounds_per_block == 2  # 32 gradient steps of 16 per round
-    assert [len(v) for v in result.ms_per_round.values()] == [3, 3]
-    paper = AgentConfig()
-    result = bench.interleaved_rounds(paper, AgentConfig(kernels="fused"), 1, 1, 16)
-    assert result.rounds_per_block == 16
-    assert bench.format_interleaved([]) == []
+def test_kernel_rounds_train_both_kernels_in_abba_order():
+    configs = bench_pipeline.learner_configs(bench_pipeline.load_config(TINY))
+    result = bench.kernel_rounds(configs["paper"], configs["paper_fused"], 2, 3, 10, 0, "paper", 40)
+    order = [list(r) for r in result.runs]
+    assert order == [["reference", "fused"], ["fused", "reference"], ["reference", "fused"]]
+    for r in result.runs:
+        assert {kernels: run.kernels for kernels, run in r.items()} == {
+            "reference": "reference",
+            "fused": "fused",
+        }
+        assert all(run.agents == 2 and run.all_updated for run in r.values())
+    per_decision = [{k: run.cpu_s / run.decisions for k, run in r.items()} for r in result.runs]
+    assert result.ratios() == pytest.approx([r["fused"] / r["reference"] for r in per_decision])
+    assert result.ratio() == sorted(result.ratios())[1]
+    assert bench.format_kernel_rounds([]) == []
 
 
 def test_the_sb3_peer_leaves_no_folder_behind(monkeypatch, tmp_path):
