@@ -998,19 +998,20 @@ def format_kernels(results: list[BatchedThroughput], peer: PeerThroughput | None
 
 
 @dataclass
-class KernelRounds:
-    """One learner's training runs with the reference and with the fused kernels at one K,
-    in alternating rounds: each round's two `batched_training` measurements, by kernels."""
+class TrainingRounds:
+    """Two training setups measured in alternating rounds: each round's `batched_training`
+    run by key, and the second key's CPU per agent-decision over the first's."""
 
-    learner: str  # paper or code
-    agents: int
-    runs: list[dict[str, BatchedThroughput]]  # one per round, KERNELS -> that round's run
+    label: str  # what was measured, e.g. "paper learner K=5"
+    keys: tuple  # (the base, the other)
+    runs: list[dict[object, BatchedThroughput]]  # one per round
 
     def ratios(self, part: str | None = None) -> list[float]:
-        """Each round's fused CPU per agent-decision (of `part`, else all of it) over the
-        reference's."""
+        """Each round's CPU per agent-decision (of `part`, else all of it) of the other
+        setup over the base's."""
+        base, other = self.keys
         return [
-            r["fused"].cpu_ms_per_decision(part) / r["reference"].cpu_ms_per_decision(part)
+            r[other].cpu_ms_per_decision(part) / r[base].cpu_ms_per_decision(part)
             for r in self.runs
         ]
 
@@ -1018,8 +1019,8 @@ class KernelRounds:
         """The median over rounds of each round's ratio."""
         return float(np.median(self.ratios(part)))
 
-    def median_ms(self, kernels: str, part: str | None = None) -> float:
-        return float(np.median([r[kernels].cpu_ms_per_decision(part) for r in self.runs]))
+    def median_ms(self, key, part: str | None = None) -> float:
+        return float(np.median([r[key].cpu_ms_per_decision(part) for r in self.runs]))
 
 
 def kernel_rounds(
@@ -1031,7 +1032,7 @@ def kernel_rounds(
     seed: int = 0,
     learner: str = "paper",
     warm_decisions: int = WARM_DECISIONS,
-) -> KernelRounds:
+) -> TrainingRounds:
     """`rounds` rounds of whole training runs (`batched_training`, `agents` seeds, `decisions`
     each) with the Configs `reference` and `fused` (the same but for agent.kernels), in ABBA
     order. Sections of a bench run minutes apart, and this machine's speed drifts by more than
@@ -1047,7 +1048,27 @@ def kernel_rounds(
             configs[kernels], agents, decisions, seed, learner, warm_decisions
         ),
     )
-    return KernelRounds(learner, agents, runs)
+    return TrainingRounds(f"{learner} learner K={agents}", tuple(configs), runs)
+
+
+def agents_rounds(
+    base,
+    pair: tuple[int, int],
+    rounds: int,
+    decisions: int,
+    seed: int = 0,
+    warm_decisions: int = WARM_DECISIONS,
+) -> TrainingRounds:
+    """`rounds` rounds of whole training runs of Config `base` (the paper learner) with the two
+    agent counts of `pair`, in ABBA order: whether K agents in one process cost less per
+    agent-decision than fewer, which is what pooling configurations into one job rests on
+    (`make reproduce` pools up to the K this measured to pay)."""
+    runs = _alternating(
+        list(pair),
+        rounds,
+        lambda k: batched_training(base, k, decisions, seed, "paper", warm_decisions),
+    )
+    return TrainingRounds("paper learner", tuple(pair), runs)
 
 
 def _alternating(keys: list, rounds: int, measure: Callable) -> list[dict]:
@@ -1153,22 +1174,35 @@ def format_probe(ms: float, when: str) -> str:
     )
 
 
-def format_kernel_rounds(results: list[KernelRounds]) -> list[str]:
+def format_kernel_rounds(results: list[TrainingRounds]) -> list[str]:
     if not results:
         return []
-    lines = [
+    return [
         "Fused against reference kernels in alternating training runs (batched_training, as"
         f" above, {len(results[0].runs)} rounds in ABBA order; medians of CPU ms per"
-        " agent-decision, and of the rounds' fused/reference ratios, whole and update):"
+        " agent-decision, and of the rounds' fused/reference ratios, whole and update):",
+        *(_rounds_line(r, "reference", "fused") for r in results),
     ]
-    for r in results:
-        each = ", ".join(f"{x:.3f}" for x in r.ratios())
-        lines.append(
-            f"  {r.learner} learner K={r.agents}: reference {r.median_ms('reference'):.2f} ms,"
-            f" fused {r.median_ms('fused'):.2f} ms: {r.ratio():.3f}x (rounds: {each});"
-            f" update {r.ratio('update'):.3f}x"
-        )
-    return lines
+
+
+def format_agents_rounds(results: list[TrainingRounds]) -> list[str]:
+    if not results:
+        return []
+    return [
+        "More agents per process, what pooling configurations into one job rests on (the paper"
+        f" learner in alternating training runs, {len(results[0].runs)} rounds in ABBA order;"
+        " medians of CPU ms per agent-decision, and of the rounds' ratios, whole and update):",
+        *(_rounds_line(r, f"K={r.keys[0]}", f"K={r.keys[1]}") for r in results),
+    ]
+
+
+def _rounds_line(r: TrainingRounds, base: str, other: str) -> str:
+    each = ", ".join(f"{x:.3f}" for x in r.ratios())
+    return (
+        f"  {r.label}: {base} {r.median_ms(r.keys[0]):.2f} ms, {other}"
+        f" {r.median_ms(r.keys[1]):.2f} ms: {r.ratio():.3f}x (rounds: {each});"
+        f" update {r.ratio('update'):.3f}x"
+    )
 
 
 def format_goals(

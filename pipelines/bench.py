@@ -34,7 +34,10 @@ Measured in one run, printed as each part finishes:
   then the same two pairs in `kernel_rounds` rounds of alternating training runs at each K of
   `kernel_agents`, which a few percent can be read from: the sections above run minutes
   apart, and this machine's speed drifts between them (whole runs, not update rounds back to
-  back, which keep the caches warm and misjudged changes before).
+  back, which keep the caches warm and misjudged changes before);
+- the paper learner at the two K of each pair of `pool_pairs` in `pool_rounds` rounds of
+  alternating training runs: whether more agents per process cost less per agent-decision,
+  which `make reproduce`'s pooling of configurations into jobs of up to 6 agents rests on.
 Everything it measures is `lcbench.bench`. CPU time is this process's (time.process_time): on a
 shared machine the steadier figure; wall time is printed beside it.
 
@@ -56,12 +59,23 @@ from lcbench import bench
 from lcbench.agents.network import native_bfloat16
 from lcbench.config import Config
 from lcbench.env import EnvConfig
-from pipelines._common import command, compose_config, precheck, to_config
+from pipelines._common import BadInput, command, compose_config, precheck, to_config
 from pipelines.schema import BenchConfig
 
 
 def load_config(overrides: list[str]) -> BenchConfig:
-    return OmegaConf.to_object(compose_config("bench_schema", overrides))
+    return typed(compose_config("bench_schema", overrides))
+
+
+def typed(cfg) -> BenchConfig:
+    """The bench's config, refused in one line where a later section would fail on it."""
+    c: BenchConfig = OmegaConf.to_object(cfg)
+    for name in ("batched_agents", "peer_agents", "kernel_agents"):
+        if any(k < 1 for k in getattr(c, name)):
+            raise BadInput(f"{name}: every K must be >= 1, got {getattr(c, name)}")
+    if any(len(pair) != 2 or min(pair) < 1 for pair in c.pool_pairs):
+        raise BadInput(f"pool_pairs: each must be two K >= 1, e.g. [[3,6]], got {c.pool_pairs}")
+    return c
 
 
 def run(c: BenchConfig, out=print) -> None:
@@ -140,6 +154,18 @@ def run(c: BenchConfig, out=print) -> None:
         for k in (c.kernel_agents if c.kernel_rounds > 0 else [])
     ]
     out("\n".join(bench.format_kernel_rounds(kernels)))
+    pooled = [
+        bench.agents_rounds(
+            learners["paper"],
+            tuple(pair),
+            c.pool_rounds,
+            c.batched_decisions,
+            c.seed,
+            c.warm_decisions,
+        )
+        for pair in (c.pool_pairs if c.pool_rounds > 0 else [])
+    ]
+    out("\n".join(bench.format_agents_rounds(pooled)))
     probe("end")
 
 
@@ -169,7 +195,7 @@ def learner_configs(c: BenchConfig) -> dict[str, Config]:
 @command("lcbench-bench")
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    precheck(argv, "bench_schema", OmegaConf.to_object)
+    precheck(argv, "bench_schema", typed)
     run(load_config(argv), out=lambda text: print(text, flush=True))
 
 

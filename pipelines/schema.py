@@ -81,6 +81,10 @@ class BenchConfig:
     # many decisions as the batched section's), at each K of kernel_agents; 0: skipped
     kernel_rounds: int = 3
     kernel_agents: list[int] = field(default_factory=lambda: [1, 5])
+    # the paper learner at the two K of each pair in this many rounds of alternating training
+    # runs (pipelines.reproduce's POOLED_AGENTS is the K measured to pay); 0: skipped
+    pool_rounds: int = 3
+    pool_pairs: list[list[int]] = field(default_factory=lambda: [[3, 6], [5, 10]])
 
 
 @dataclass

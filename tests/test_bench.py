@@ -26,6 +26,8 @@ TINY = [
     "sb3_decisions=20",
     "kernel_agents=[1,2]",
     "kernel_rounds=2",
+    "pool_pairs=[[1,2]]",
+    "pool_rounds=2",
     "peer_rounds=2",
     "peer_agents=[1,2]",
 ]
@@ -110,6 +112,25 @@ def test_kernel_rounds_alternate_whole_training_runs_for_each_learner_and_k(benc
             reference, fused, median, first, second, update = (float(v) for v in found.groups())
             assert reference > 0 and fused > 0 and update > 0
             assert median == pytest.approx((first + second) / 2, abs=1.5e-3)  # two rounds
+
+
+def test_more_agents_per_process_alternate_whole_training_runs(bench_text):
+    block = bench_text.split("More agents per process, what pooling")[1]
+    assert "2 rounds in ABBA order" in block
+    line = re.search(r"paper learner: K=1 (\S+) ms, K=2 (\S+) ms: (\S+)x \(rounds: (.*)\)", block)
+    assert line, block
+    one, two, median = (float(line.group(i)) for i in (1, 2, 3))
+    rounds = [float(x) for x in line.group(4).split(", ")]
+    assert one > 0 and two > 0 and len(rounds) == 2
+    assert median == pytest.approx(sum(rounds) / 2, abs=1.5e-3)
+
+
+def test_agents_rounds_train_both_agent_counts_in_abba_order():
+    base = bench_pipeline.learner_configs(bench_pipeline.load_config(TINY))["paper"]
+    result = bench.agents_rounds(base, (1, 2), 2, 10, 0, 40)
+    assert [list(r) for r in result.runs] == [[1, 2], [2, 1]]
+    assert [[run.agents for run in r.values()] for r in result.runs] == [[1, 2], [2, 1]]
+    assert bench.format_agents_rounds([]) == []
 
 
 def test_kernel_rounds_train_both_kernels_in_abba_order():

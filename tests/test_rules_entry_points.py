@@ -21,6 +21,8 @@ CASES = [
     ("pipelines.reproduce", ["launcher=warp"], "launcher"),
     ("pipelines.bench", ["train_decisions=abc"], "train_decisions"),
     ("pipelines.bench", ["foo=1"], "foo"),
+    ("pipelines.bench", ["pool_pairs=[[3]]"], "pool_pairs"),
+    ("pipelines.bench", ["kernel_agents=[0,5]"], "kernel_agents"),
     ("pipelines.register", ["model_name=x"], "run_id"),
     ("pipelines.register", ["run_id=abc"], "run_id"),
     ("pipelines.register", [f"run_id={'0' * 32}", "model_name=a/b"], "model_name"),

@@ -265,8 +265,9 @@ class _Linear(torch.autograd.Function):
     into the flat gradient (7.7 MB for the Keras network's head.0, 0.13 MB for the paper's
     conv2 at K = 5); here it is g^T x, (K, out, in), written straight into `into` where given
     (no copy at all). MKL's product in that orientation is also the faster one for the paper's
-    conv2 (64 x 624 x 512 per agent at batch 16): ~4% off the paper learner's update round at
-    K = 1 and 5 (interleaved in one process, 2026-12-25, an AMD EPYC). Each element is the
+    conv2 (64 x 624 x 512 per agent at batch 16) in back-to-back update rounds (~4% off one at
+    K = 1 and 5, 2026-12-25, an AMD EPYC), though not measurably in whole training runs (0.98x
+    the update's CPU at K = 5, 0.99x at K = 1: README, Speed). Each element is the
     same sum of the same M products either way, and MKL gives the same bits (zeros' signs
     aside, which Adam cannot see) for every layer but conv.0, whose 8 inputs take another of
     MKL's kernels in one orientation (every element rounded otherwise), so conv.0 stays
