@@ -1175,25 +1175,32 @@ def format_probe(ms: float, when: str) -> str:
 
 
 def format_kernel_rounds(results: list[TrainingRounds]) -> list[str]:
-    if not results:
-        return []
-    return [
+    return _rounds_section(
         "Fused against reference kernels in alternating training runs (batched_training, as"
-        f" above, {len(results[0].runs)} rounds in ABBA order; medians of CPU ms per"
-        " agent-decision, and of the rounds' fused/reference ratios, whole and update):",
-        *(_rounds_line(r, "reference", "fused") for r in results),
-    ]
+        " above, {rounds} rounds in ABBA order; medians of CPU ms per agent-decision, and of"
+        " the rounds' fused/reference ratios, whole and update):",
+        results,
+        lambda r: ("reference", "fused"),
+    )
 
 
 def format_agents_rounds(results: list[TrainingRounds]) -> list[str]:
+    return _rounds_section(
+        "More agents per process, what pooling configurations into one job rests on (the paper"
+        " learner in alternating training runs, {rounds} rounds in ABBA order; medians of CPU"
+        " ms per agent-decision, and of the rounds' ratios, whole and update):",
+        results,
+        lambda r: (f"K={r.keys[0]}", f"K={r.keys[1]}"),
+    )
+
+
+def _rounds_section(header: str, results: list[TrainingRounds], names: Callable) -> list[str]:
+    """`header` (its {rounds} filled in), then one `_rounds_line` per result, its two setups
+    named by `names(result)`; nothing if there are no results."""
     if not results:
         return []
-    return [
-        "More agents per process, what pooling configurations into one job rests on (the paper"
-        f" learner in alternating training runs, {len(results[0].runs)} rounds in ABBA order;"
-        " medians of CPU ms per agent-decision, and of the rounds' ratios, whole and update):",
-        *(_rounds_line(r, f"K={r.keys[0]}", f"K={r.keys[1]}") for r in results),
-    ]
+    lines = [_rounds_line(r, *names(r)) for r in results]
+    return [header.format(rounds=len(results[0].runs)), *lines]
 
 
 def _rounds_line(r: TrainingRounds, base: str, other: str) -> str:

@@ -108,18 +108,12 @@ def run(c: BenchConfig, out=print) -> None:
         " CPU-second = total CPU seconds / (K x decisions); CPU time by time.process_time):"
     )
     batched = []
-    sections = (
-        ("paper", c.batched_decisions),
-        ("code", c.code_decisions),
-        (bench.BF16_LEARNER, c.batched_decisions),
-        *(
-            (fused, c.batched_decisions if base == "paper" else c.code_decisions)
-            for fused, base in bench.FUSED_LEARNERS.items()
-        ),
-    )
-    for name, decisions in sections:
+    decisions = {"paper": c.batched_decisions, "code": c.code_decisions}  # per agent, by learner
+    decisions |= {bench.BF16_LEARNER: c.batched_decisions}
+    decisions |= {fused: decisions[base] for fused, base in bench.FUSED_LEARNERS.items()}
+    for name, each in decisions.items():
         runs = [
-            bench.batched_training(learners[name], k, decisions, c.seed, name, c.warm_decisions)
+            bench.batched_training(learners[name], k, each, c.seed, name, c.warm_decisions)
             for k in c.batched_agents
         ]
         out("\n".join(bench.format_batched(runs)))
@@ -145,7 +139,7 @@ def run(c: BenchConfig, out=print) -> None:
             learners[fused],
             k,
             c.kernel_rounds,
-            c.batched_decisions if base == "paper" else c.code_decisions,
+            decisions[base],
             c.seed,
             base,
             c.warm_decisions,
