@@ -6,7 +6,7 @@ Adam's moments; its update was made cheaper without changing a bit of what it co
 reference runs are keyed by lcbench.semantics.LEARNER, which did not move). Each shortcut is
 checked here against the code as it was (commit 24d3604), kept below as the reference: the
 linear layer and its weight gradient written into the flat gradient buffer (`_Linear`), the
-flat gradient, Adam's sqrt of a raised second moment, Adam piece by piece, and whole learners
+flat gradient, Adam's sqrt of a raised second moment, Adam compiled, and whole learners
 of both networks with both update shapes: losses, actions, weights, target weights, Adam's
 moments and step counts.
 
@@ -19,12 +19,14 @@ learner, the only one any committed run used, is unchanged).
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 import lcbench.agents.network as network
+from lcbench.agents import adam_kernels, optim
 from lcbench.agents.dqn import DQNLearner
-from lcbench.agents.optim import PIECE, PIECES_FROM, SQRT_FLOOR, StackedAdam, _floor_is_exact
+from lcbench.agents.optim import SQRT_FLOOR, StackedAdam, _floor_is_exact
 from lcbench.agents.replay import Transitions
 from lcbench.config import AgentConfig
 
@@ -341,18 +343,18 @@ def adam_stream(k: int, size: int, seed: int):
 @pytest.mark.parametrize(
     ("k", "size"),
     [
-        (1, 1_940_294),  # the Keras network's parameters: in pieces
-        (4, 2 * PIECE + 31),  # in pieces, agents' rows ending inside pieces
-        (3, PIECES_FROM // 3 + 1),
-        (5, 81_222),  # the paper network's: in one call
-        (2, PIECE - 5),
+        (1, 1_940_294),  # the Keras network's parameters
+        (4, 2 * adam_kernels.CHUNK + 31),  # agents' rows ending inside a chunk
+        (3, 174_763),
+        (5, 81_222),  # the paper network's
+        (2, adam_kernels.CHUNK - 5),
         (1, 17),
     ],
 )
 @pytest.mark.parametrize("threads", [1, 2])
-def test_adam_piece_by_piece_and_in_place_is_adam_as_it_was(k, size, threads):
-    """Every agent stepping (piece by piece on one thread, in one call on two) and subsets
-    stepping, against the step as it was: parameters, moments and step counts bit for bit."""
+def test_adam_compiled_and_in_torch_operations_is_adam_as_it_was(k, size, threads):
+    """Every agent stepping and subsets stepping (compiled on one thread, torch's operations
+    on two), against the step as it was: parameters, moments and step counts bit for bit."""
     torch.set_num_threads(threads)
     start = torch.randn(k, size, generator=torch.Generator().manual_seed(1))
     new, old = StackedAdam(start.clone(), lr=0.00025), StackedAdam(start.clone(), lr=0.00025)
@@ -362,6 +364,7 @@ def test_adam_piece_by_piece_and_in_place_is_adam_as_it_was(k, size, threads):
         mask = torch.ones(k, dtype=torch.bool)
         if k > 1 and step % 4 == 3:
             mask[step % k] = False
+        assert new._compiled(grad) == (threads == 1)
         new.step(grad, mask)
         reference_adam_step(old, grad, mask)
     for name in ("params", "exp_avg", "exp_avg_sq", "steps"):
@@ -372,22 +375,41 @@ def test_adam_piece_by_piece_and_in_place_is_adam_as_it_was(k, size, threads):
         assert bool(((v > 0) & (v < SQRT_FLOOR)).any())
 
 
-def test_adam_goes_piece_by_piece_only_where_that_is_bitwise_and_pays():
-    big = (2, PIECES_FROM // 2)
-    adam = StackedAdam(torch.zeros(big), lr=0.1)
-    assert adam._in_pieces(torch.zeros(big))
-    assert not adam._in_pieces(torch.zeros(big[::-1]).t())
-    assert not StackedAdam(torch.zeros(2, 10), lr=0.1)._in_pieces(torch.zeros(2, 10))
+def test_adam_is_compiled_only_where_it_gives_torchs_bits():
+    state = (2, 1000)
+    adam = StackedAdam(torch.zeros(state), lr=0.1)
+    assert optim.compiled_gives_torchs_bits()  # on this machine: else the compiled step is idle
+    assert adam._compiled(torch.zeros(state))
+    assert not adam._compiled(torch.zeros(state[::-1]).t())  # not contiguous
+    assert not StackedAdam(torch.zeros(state, dtype=torch.float64), lr=0.1)._compiled(
+        torch.zeros(state, dtype=torch.float64)
+    )
     torch.set_num_threads(2)
-    assert not adam._in_pieces(torch.zeros(big))
-    plan = StackedAdam(torch.zeros(3, PIECE + 7), lr=0.1)._plan()
-    assert [(a, b) for a, b, _ in plan] == [
-        (i * PIECE, min((i + 1) * PIECE, 3 * (PIECE + 7))) for i in range(4)
-    ]
-    assert plan[1][2] == [(0, 0, 7), (1, 7, PIECE)]
+    assert not adam._compiled(torch.zeros(state))
 
 
-@pytest.mark.parametrize(("k", "size"), [(1, PIECES_FROM + 3), (3, 1000)])
+def test_the_check_refuses_a_compiled_step_that_rounds_otherwise(monkeypatch):
+    """A compiled step with IEEE's correctly rounded sqrt in place of MKL's (or any other
+    rounding) fails the once-per-process check, so torch's operations run instead; so does a
+    torch without MKL's sqrt."""
+    assert optim.compiled_gives_torchs_bits.__wrapped__()
+
+    def ieee_sqrt_rows(p, g, m, v, rows, step_size, c2, w1, b2, w2, eps, floor, scratch):
+        for a in rows:
+            ga, ma, va = (torch.from_numpy(x[a]) for x in (g, m, v))
+            ma.lerp_(ga, float(w1))
+            va.mul_(float(b2)).addcmul_(ga, ga, value=float(w2))
+            root = torch.from_numpy(np.sqrt(np.maximum(v[a], floor)))
+            update = ma / (root / float(c2[a]) + float(eps)) * float(step_size[a])
+            torch.from_numpy(p[a]).sub_(update)
+
+    monkeypatch.setattr(adam_kernels, "adam_rows", ieee_sqrt_rows)
+    assert not optim.compiled_gives_torchs_bits.__wrapped__()
+    monkeypatch.setattr(adam_kernels, "AVAILABLE", False)
+    assert not optim.compiled_gives_torchs_bits.__wrapped__()
+
+
+@pytest.mark.parametrize(("k", "size"), [(1, 524_291), (3, 1000)])
 def test_adams_state_does_not_see_the_sign_of_a_zero_gradient(k, size):
     """m starts +0 and lerp(+0, +-0, w) is +0; g*g is +0 whichever the sign: a gradient's -0
     in place of +0 leaves the parameters, moments and step counts bit for bit as they were."""
@@ -405,14 +427,3 @@ def test_adams_state_does_not_see_the_sign_of_a_zero_gradient(k, size):
     for name in ("params", "exp_avg", "exp_avg_sq", "steps"):
         assert_bitwise(getattr(plus, name), getattr(minus, name))
     assert not bool(torch.signbit(plus.exp_avg[plus.exp_avg == 0]).any())
-
-
-def test_adams_views_of_the_pieces_follow_the_gradient_tensor():
-    adam = StackedAdam(torch.zeros(2, PIECES_FROM // 2 + 3), lr=0.1)
-    first, other = torch.ones(2, PIECES_FROM // 2 + 3), torch.ones(2, PIECES_FROM // 2 + 3)
-    views = adam._piece_views(first)
-    assert adam._piece_views(first)[0][0] is views[0][0]  # made once for the online buffer
-    again = adam._piece_views(other)
-    assert [v[0].data_ptr() for v in again] == [
-        other.data_ptr() + 4 * start for start, _, _ in adam._plan()
-    ]

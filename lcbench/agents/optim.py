@@ -5,24 +5,32 @@ yet (or that has finished) must not move at all, so the step takes a mask. The a
 Adam's (Kingma and Ba; PyTorch's defaults: betas 0.9 and 0.999, eps 1e-8, no weight decay),
 elementwise, so an agent's parameters do not depend on the others'.
 
-The step is the same sequence of torch operations on every element whichever way it runs (all
-agents in place, a subset on gathered copies, or all agents piece by piece: `_step_in_pieces`);
-tests/test_agents_learner.py checks each against the plain one-call step, bit for bit.
+The reference step is a sequence of torch operations (`_step`: all agents in place, or a
+subset on gathered copies). On the CPU on one thread the same arithmetic runs compiled instead
+(`adam_kernels`: one pass through the state instead of ten, 0.6-0.7x the time), where a check
+once per process finds it gives the torch operations' bits (`compiled_gives_torchs_bits`);
+tests/test_agents_learner.py and tests/test_agents_update_bits.py check both against the step
+as it was, bit for bit.
 
 With `fused` (`agent.kernels=fused`) the step is torch's own fused Adam kernel instead, one
 pass over each agent's row (`torch.optim.adam.adam(fused=True)`, each row with its own step
-count): a fraction of the ten passes' memory traffic, the same Adam, other rounding.
+count): the same Adam, other rounding (its sqrt is not MKL's).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
+import numpy as np
 import torch
 from torch.optim.adam import adam as functional_adam
 
-# sqrt(v) is torch.sqrt, which on CPU is MKL's vsSqrt: not correctly rounded (it differs from
-# IEEE sqrt on ~0.6% of float32 inputs), so no other sqrt may replace it, and ~13x slower on
+from lcbench.agents import adam_kernels
+
+# sqrt(v) is torch.sqrt, which on CPU is MKL's vmsSqrt: not correctly rounded (it differs from
+# IEEE sqrt on 17-20% of float32 inputs on the AMD EPYC here), so no other sqrt may replace it
+# (the compiled step calls the same function, `adam_kernels`), and ~13x slower on
 # zeros and denormals than on normal numbers; a second moment that never saw a non-zero
 # gradient (over half of the Keras network's head.0: the inputs a ReLU zeroed) is zero. Every
 # v <= SQRT_FLOOR gives sqrt(v) <= 2^-60 and sqrt(v) / c2 <= 2^-60 / sqrt(0.001) < 3e-17 (c2,
@@ -32,15 +40,6 @@ from torch.optim.adam import adam as functional_adam
 # (checked for every float32 v <= SQRT_FLOOR at several steps in tests/test_agents_learner.py).
 # `_floor_is_exact` checks that margin for other eps and beta2; where it fails, the plain sqrt.
 SQRT_FLOOR = 2.0**-120
-
-# Elements per piece of `_step_in_pieces`: a piece's gradient, moments, parameters and scratch
-# (5 x 256 kB) stay in a core's 2 MB L2 cache through the step's ten operations. A multiple of
-# every CPU vector loop's stride (2 x 16 floats with AVX-512), which the bitwise argument needs.
-PIECE = 1 << 16
-# Pieces pay where the state does not fit in that cache, from 2 MB per tensor (the Keras
-# network's 1.94M parameters at any K; the paper network's 81k from K = 7). Below it the ten
-# more operations per piece cost more than they save (+90 us a step for the paper's at K = 1).
-PIECES_FROM = 1 << 19
 
 
 def _floor_is_exact(beta2: float, eps: float) -> bool:
@@ -68,25 +67,21 @@ class StackedAdam:
         self.exp_avg_sq = torch.zeros_like(params)
         self.steps = torch.zeros(params.shape[0], 1, dtype=torch.float64, device=params.device)
         self._floor = _floor_is_exact(self.beta2, eps)
-        self._scratch: torch.Tensor | None = None  # the denominator, then the update
-        self._pieces: list | None = None  # _step_in_pieces' plan, and its views:
-        self._views: list | None = None
-        self._views_key: tuple | None = None
-        self._grad_views: list[torch.Tensor] = []
-        self._large = (  # a state worth stepping in pieces, on CPU
-            params.numel() >= PIECES_FROM and params.device.type == "cpu" and params.is_contiguous()
-        )
+        self._scratch: np.ndarray | None = None  # the compiled step's chunk of square roots
 
     @torch.no_grad()
     def step(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
         """One Adam step for the agents where `mask` (K,) is True; the others are untouched."""
         if self.fused:
             self._fused_step(mask.nonzero().flatten().tolist(), grad)
-        elif bool(mask.all()):
-            if self._in_pieces(grad):
-                self._step_in_pieces(grad)
-            else:
-                self._step(slice(None), grad)
+        elif self._compiled(grad):
+            self._compiled_step(grad, mask)
+        else:
+            self._torch_step(grad, mask)
+
+    def _torch_step(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
+        if bool(mask.all()):
+            self._step(slice(None), grad)
         elif bool(mask.any()):
             self._step(mask.nonzero().flatten(), grad)
 
@@ -134,87 +129,42 @@ class StackedAdam:
         )
         self.steps[agents] += 1
 
-    def _step_in_pieces(self, grad: torch.Tensor) -> None:
-        """`_step` for every agent: the same operations, on consecutive PIECE-element pieces of
-        the flat (K x P) state in turn, so that a piece stays in the core's cache from the
-        first operation to the last instead of every operation streaming the whole state
-        through memory (the Keras network's is 4 x 7.7 MB per agent).
-
-        Each element gets the bits it gets in `_step`: every operation is elementwise, and
-        torch's CPU loops, which take 2 x (vector width) elements at a time and finish a call's
-        last (n mod that) elements with scalar code (which could round differently: lerp's
-        vector code is a fused multiply-add), see the same split, since pieces start at
-        multiples of PIECE and the last ends where the state does. Division by and
-        multiplication with an agent's correction (one IEEE operation, vector or not) go per
-        agent's part of a piece. Only on one CPU thread: with more, torch splits a call
-        between threads at its own points."""
-        pieces = self._piece_views(grad)
-        self.steps += 1
-        step_size, correction2_sqrt = self._corrections(self.steps, grad.dtype)
-        self._step_size.copy_(step_size)  # the parts' views read them
-        self._correction2_sqrt.copy_(correction2_sqrt)
-        weight1, weight2 = 1 - self.beta1, 1 - self.beta2
-        for gp, mp, vp, pp, denom, parts in pieces:
-            mp.lerp_(gp, weight1)
-            vp.mul_(self.beta2).addcmul_(gp, gp, value=weight2)
-            self._sqrt(vp, denom)
-            for part, c2, _ in parts:
-                part.div_(c2)
-            denom.add_(self.eps)
-            torch.div(mp, denom, out=denom)
-            for part, _, size in parts:
-                part.mul_(size)
-            pp.sub_(denom)
-
-    def _in_pieces(self, grad: torch.Tensor) -> bool:
+    def _compiled(self, grad: torch.Tensor) -> bool:
+        """Whether the compiled step takes this state: float32 on the CPU, contiguous, on one
+        thread (with more, torch's operations run in parallel), where it gives torch's bits."""
+        state = (self.params, grad, self.exp_avg, self.exp_avg_sq)
         return (
-            self._large
-            and torch.get_num_threads() == 1
-            and grad.is_contiguous()
+            all(t.device.type == "cpu" and t.dtype == torch.float32 for t in state)
+            and all(t.is_contiguous() for t in state)
             and grad.shape == self.params.shape
+            and torch.get_num_threads() == 1
+            and compiled_gives_torchs_bits()
         )
 
-    def _plan(self) -> list[tuple[int, int, list[tuple[int, int, int]]]]:
-        """(start, stop, [(agent, lo, hi) relative to start]) of every piece of the state."""
-        if self._pieces is None:
-            agents, size = self.params.shape
-            self._pieces = []
-            for start in range(0, agents * size, PIECE):
-                stop = min(start + PIECE, agents * size)
-                parts = [
-                    (a, max(start, a * size) - start, min(stop, (a + 1) * size) - start)
-                    for a in range(start // size, (stop - 1) // size + 1)
-                ]
-                self._pieces.append((start, stop, parts))
-        return self._pieces
-
-    def _piece_views(self, grad: torch.Tensor) -> list[tuple]:
-        """Each piece's (gradient, m, v, parameters, scratch, [(scratch part, sqrt of the
-        agent's correction, its step size)]) as views, made once (the gradient's again when it
-        is another tensor): slicing anew costs ~15 us a piece, a tenth of the step."""
-        key = (grad.data_ptr(), grad.shape, grad.stride())
-        if self._views is None:
-            agents = self.params.shape[0]
-            dtype, device = self.params.dtype, self.params.device
-            self._scratch = torch.empty(PIECE, dtype=dtype, device=device)
-            self._step_size = torch.empty(agents, 1, dtype=dtype, device=device)
-            self._correction2_sqrt = torch.empty(agents, 1, dtype=dtype, device=device)
-            p, m, v = self.params.view(-1), self.exp_avg.view(-1), self.exp_avg_sq.view(-1)
-            self._views = []
-            for start, stop, parts in self._plan():
-                denom = self._scratch[: stop - start]
-                agent_parts = [
-                    (denom[lo:hi], self._correction2_sqrt[a], self._step_size[a])
-                    for a, lo, hi in parts
-                ]
-                self._views.append(
-                    [m[start:stop], v[start:stop], p[start:stop], denom, agent_parts]
-                )
-        if self._views_key != key:
-            g = grad.view(-1)
-            self._grad_views = [g[start:stop] for start, stop, _ in self._plan()]
-            self._views_key = key
-        return [(gp, *views) for gp, views in zip(self._grad_views, self._views, strict=True)]
+    def _compiled_step(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
+        """`_step`'s operations for the agents in `mask`, compiled (`adam_kernels`)."""
+        rows = mask.nonzero().flatten()
+        if not len(rows):
+            return
+        self.steps[rows] += 1
+        step_size, correction2_sqrt = self._corrections(self.steps, grad.dtype)
+        if self._scratch is None:
+            self._scratch = np.empty(adam_kernels.CHUNK, dtype=np.float32)
+        adam_kernels.adam_rows(
+            self.params.detach().numpy(),
+            grad.detach().numpy(),
+            self.exp_avg.numpy(),
+            self.exp_avg_sq.numpy(),
+            rows.numpy(),
+            step_size.view(-1).numpy(),
+            correction2_sqrt.view(-1).numpy(),
+            np.float32(1 - self.beta1),  # each scalar as torch rounds it for a float32 tensor
+            np.float32(self.beta2),
+            np.float32(1 - self.beta2),
+            np.float32(self.eps),
+            np.float32(SQRT_FLOOR if self._floor else -np.inf),
+            self._scratch,
+        )
 
     def _corrections(self, steps: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """Adam's step size and the square root of its second bias correction, (K, 1): in
@@ -241,3 +191,30 @@ class StackedAdam:
         self.exp_avg[agent] = state["exp_avg"]
         self.exp_avg_sq[agent] = state["exp_avg_sq"]
         self.steps[agent] = state["steps"]
+
+
+@functools.cache
+def compiled_gives_torchs_bits() -> bool:
+    """Whether the compiled step gives `_step`'s bits on this machine (its claims about torch's
+    build and MKL, `adam_kernels`), checked once per process: three agents of 5,007 elements
+    (gradients over many binades, a third of them zero, squares down to denormals), four steps,
+    one with an agent masked; parameters, moments and step counts bit for bit."""
+    if not adam_kernels.AVAILABLE:
+        return False
+    g = torch.Generator().manual_seed(0)
+    start = torch.randn(3, 5007, generator=g)
+    reference, compiled = StackedAdam(start.clone(), 1e-3), StackedAdam(start.clone(), 1e-3)
+    for step in range(4):
+        scale = 1e-3 * torch.exp(torch.randn(3, 5007, generator=g) * 10)
+        grad = torch.randn(3, 5007, generator=g) * scale
+        grad[:, ::3] = 0.0
+        mask = torch.tensor([True, step != 2, True])
+        reference._torch_step(grad, mask)
+        compiled._compiled_step(grad, mask)
+    names = ("params", "exp_avg", "exp_avg_sq", "steps")
+    return all(_bits(getattr(reference, n)).equal(_bits(getattr(compiled, n))) for n in names)
+
+
+def _bits(t: torch.Tensor) -> torch.Tensor:
+    """A float tensor's bits as integers (telling -0.0 from +0.0 and NaN payloads apart)."""
+    return t.view(torch.int64 if t.element_size() == 8 else torch.int32)
