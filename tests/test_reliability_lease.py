@@ -130,6 +130,25 @@ def test_of_two_runs_started_at_once_the_earliest_is_kept(store, other_process):
     assert [r.info.run_id for r in active] == [theirs.info.run_id]  # ours deleted
 
 
+def test_a_rival_run_that_finished_during_the_wait_wins(store, other_process):
+    """Launched at once, a rival can create, train and finish a short run before our wait ends
+    (our create held up by the store's lock, say): no longer RUNNING, it still wins, ours is
+    deleted. Where finished runs are not skipped (`finished_wins=False`), it is no rival."""
+    client, exp_id = store
+    identity = {"lcbench.config_hash": "f", "lcbench.stage": "train"}
+    theirs = client.create_run(exp_id, tags={**identity, **_tags(other_process)})
+    client.set_terminated(theirs.info.run_id, "FINISHED")
+    mine = tracking.start_owned_run(client, exp_id, "mine", identity, identity)
+    assert isinstance(mine, str)
+    assert mine.startswith(f"run {theirs.info.run_id} was started at the same time by")
+    assert mine.endswith("and has finished")
+    active = client.search_runs([exp_id], "tags.`lcbench.config_hash` = 'f'")
+    assert [r.info.run_id for r in active] == [theirs.info.run_id]  # ours deleted
+    (again,) = tracking.start_owned_runs(client, exp_id, [("again", identity, identity)], False)
+    assert isinstance(again, tracking.Run)
+    again.finish()
+
+
 def test_a_run_taken_over_is_given_up_without_another_write(store, other_process):
     client, exp_id = store
     identity = {"lcbench.config_hash": "t", "lcbench.stage": "train"}

@@ -106,7 +106,8 @@ def evaluate_stages(
         _spec(cfgs[i], labels[i], identity) for i, identity in zip(todo, identities, strict=True)
     ]
     runs, driven = [], []  # driven: indices into todo of the runs started here
-    for k, run in enumerate(tracking.start_owned_runs(client, experiment_id, specs)):
+    skip = all(cfgs[i].tracking.skip_finished for i in todo)  # what `_open` did with finished runs
+    for k, run in enumerate(tracking.start_owned_runs(client, experiment_id, specs, skip)):
         if isinstance(run, str):  # another process started the same test at the same moment
             log.error("test of seed %d not started here: %s", cfgs[todo[k]].seed, run)
             results[todo[k]] = StageResult(None, "not_started", reason=run)

@@ -67,7 +67,10 @@ def _start_all(cfgs: list[Config], client: MlflowClient, experiment_id: str, lab
         for cfg, label in zip(cfgs, labels, strict=True)
     ]
     out = []
-    for cfg, run in zip(cfgs, tracking.start_owned_runs(client, experiment_id, specs), strict=True):
+    skip = all(cfg.tracking.skip_finished for cfg in cfgs)  # what `_open` did with finished runs
+    for cfg, run in zip(
+        cfgs, tracking.start_owned_runs(client, experiment_id, specs, skip), strict=True
+    ):
         if isinstance(run, str):  # another process started the same run at the same moment
             out.append(_not_started(None, cfg, run))
             continue

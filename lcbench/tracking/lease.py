@@ -13,7 +13,8 @@ way for every contender (docs/scale-out.md, "Who drives a run"):
   tag and back off. A run whose owner is alive is not claimed at all.
 - A new run is created with our owner tag; after the same wait, the earliest (start time, then
   run id) of the identity's RUNNING runs with a live owner wins, and every other creator
-  deletes its own run.
+  deletes its own run. A FINISHED run of the identity that showed up meanwhile wins over all
+  of them (a short run can be created and finished by a rival within the wait).
 - The owner checks the tag again before each checkpoint and at each heartbeat: a run taken over
   (a heartbeat that stalled for longer than the timeout) is given up without another write.
 """
@@ -217,23 +218,46 @@ def claim_existing(client: MlflowClient, run) -> Lease | str:
 
 
 def claim_settled(
-    client: MlflowClient, experiment_id: str, identity: dict[str, str], run_id: str
+    client: MlflowClient,
+    experiment_id: str,
+    identity: dict[str, str],
+    run_id: str,
+    finished_wins: bool = True,
 ) -> Lease | str:
     """For a run created with `owner_tags()` at least `settle()` seconds ago (time for a rival's
     run of the same identity to show): a Lease if it is the earliest RUNNING run of its
-    identity with a live owner; else it is deleted and the reason (the winner) returned."""
-    query = f"{tag_filter(identity)} and attributes.status = 'RUNNING'"
+    identity with a live owner; else it is deleted and the reason (the winner) returned.
+
+    With `finished_wins` (the caller found no finished run of the identity before creating
+    its own, and would have skipped one) a FINISHED run of the identity wins too: a rival that
+    started at the same moment can have created, trained and finished its run (a short one,
+    or ours held up by the store's lock) before this search, and is then no longer RUNNING."""
+    query = tag_filter(identity)
     runs = retry(client.search_runs, [experiment_id], filter_string=query, max_results=200)
+    finished = [r for r in runs if r.info.status == "FINISHED" and r.info.run_id != run_id]
+    if finished_wins and finished:
+        return _lose(client, run_id, min(finished, key=_started), "and has finished")
     rivals = [
         r
         for r in runs
-        if r.info.run_id == run_id
-        or alive(r.data.tags.get(OWNER_TAG), r.data.tags.get(HEARTBEAT_TAG))
+        if r.info.status == "RUNNING"
+        and (
+            r.info.run_id == run_id
+            or alive(r.data.tags.get(OWNER_TAG), r.data.tags.get(HEARTBEAT_TAG))
+        )
     ]
-    rivals.sort(key=lambda r: (r.info.start_time, r.info.run_id))
+    rivals.sort(key=_started)
     if not rivals or rivals[0].info.run_id == run_id:
         return Lease(client, run_id).start()
-    winner = rivals[0]
+    return _lose(client, run_id, rivals[0])
+
+
+def _started(run) -> tuple:
+    return run.info.start_time, run.info.run_id
+
+
+def _lose(client: MlflowClient, run_id: str, winner, how: str = "") -> str:
+    """Delete our run `run_id`, which `winner` (an MLflow Run) beat; the one-line reason."""
     retry(client.delete_run, run_id)
     owner = describe(winner.data.tags.get(OWNER_TAG), winner.data.tags.get(HEARTBEAT_TAG))
-    return f"run {winner.info.run_id} was started at the same time by {owner}"
+    return f"run {winner.info.run_id} was started at the same time by {owner} {how}".rstrip()

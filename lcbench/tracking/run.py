@@ -218,10 +218,15 @@ def start_owned_run(
 
 
 def start_owned_runs(
-    client: MlflowClient, experiment_id: str, specs: list[tuple[str, dict, dict]]
+    client: MlflowClient,
+    experiment_id: str,
+    specs: list[tuple[str, dict, dict]],
+    finished_wins: bool = True,
 ) -> list[Run | str]:
     """`start_owned_run` for several runs (name, tags, identity) at once: all are created, then
-    one wait lets rivals' runs show before each is claimed (not one wait per run)."""
+    one wait lets rivals' runs show before each is claimed (not one wait per run). With
+    `finished_wins` (the caller skips finished runs) a rival's run that finished meanwhile
+    wins as a running one does (`claim_settled`)."""
     if not specs:
         return []
     created = [
@@ -231,7 +236,7 @@ def start_owned_runs(
     time.sleep(settle())
     out: list[Run | str] = []
     for run, (_, _, identity) in zip(created, specs, strict=True):
-        claim = claim_settled(client, experiment_id, identity, run.info.run_id)
+        claim = claim_settled(client, experiment_id, identity, run.info.run_id, finished_wins)
         out.append(claim if isinstance(claim, str) else Run(client, run.info.run_id, claim))
     return out
 
