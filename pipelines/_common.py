@@ -37,6 +37,7 @@ from lcbench import tracking
 from lcbench.compat import failed_job_exception
 from lcbench.config import Config, validate
 from lcbench.errors import ConfigError
+from lcbench.process import freeze_heap_at_exit
 from pipelines import EXIT_INTERRUPTED, _sweep, main_module, quiet_schema_warning
 from pipelines._sweep import STATUS_FILE
 
@@ -367,6 +368,7 @@ def command(prog: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
     def wrap(main: Callable[..., None]) -> Callable[..., None]:
         @functools.wraps(main)
         def wrapped(*args, **kwargs) -> None:
+            freeze_heap_at_exit()
             if threading.current_thread() is threading.main_thread():
                 signal.signal(signal.SIGINT, signal.default_int_handler)
             try:

@@ -11,10 +11,13 @@ import json
 import logging
 import re
 import socket
+import subprocess
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
+from conftest import REPO
 from mlflow.tracking import MlflowClient
 
 from lcbench import tracking
@@ -356,3 +359,23 @@ def test_a_sweep_is_one_parent_run_found_again_and_tells_its_progress(run_pipeli
     (new,) = set(parents) - {parent.info.run_id}
     (child,) = client.search_runs([exp_id], "tags.`lcbench.seed` = '2'")
     assert child.data.tags[PARENT_RUN_TAG] == new
+
+
+def test_a_process_freezes_its_heap_before_its_final_collections():
+    """The stages and every command register gc.freeze at exit (lcbench.process), and it runs
+    before the handlers registered earlier, not before exit: a sweep waits for its workers'
+    exits, which otherwise walk their whole heap."""
+    code = "\n".join(
+        [
+            "import atexit, gc",
+            "atexit.register(lambda: print('at exit', gc.get_freeze_count() > 0, flush=True))",
+            "from lcbench.process import configure_process, freeze_heap_at_exit",
+            "freeze_heap_at_exit(); configure_process(1); freeze_heap_at_exit()",
+            "print('before exit', gc.get_freeze_count())",
+        ]
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.splitlines() == ["before exit 0", "at exit True"]
