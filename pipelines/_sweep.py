@@ -247,20 +247,35 @@ def kind(overrides: list[str]) -> str:
     return f"{method} {pool}" if pool else method
 
 
-def eta_seconds(records: list[dict], plan: list[list[str]] | None, now: float) -> float | None:
-    """Seconds until the sweep ends, from the points measured so far: each point still to run
-    is expected to take the mean time of the measured points of its kind, else of those that
-    learn as it does or not (a baseline only tests: where none was measured yet, the shortest
-    measured point stands in for it, not a training run), the running ones less what they have
-    run, shared among as many jobs as have run at once (but no less than the longest of them).
-    None before any point has been measured, or without the sweeper's plan."""
+def eta_seconds(
+    records: list[dict],
+    plan: list[list[str]] | None,
+    now: float,
+    expected_cpu_s: list[float] | None = None,
+) -> float | None:
+    """Seconds until the sweep ends, from the points measured so far, the running ones less
+    what they have run, shared among as many jobs as have run at once (but no less than the
+    longest of them). None before any point has been measured, or without the sweeper's plan.
+
+    With the sweeper's estimate of each point's CPU (`expected_cpu_s`, lcbench.cost), a point
+    still to run is expected to take its estimate times the measured points' seconds per
+    estimated second (those of its kind, else all): one kind's points can differ much (the
+    published code's network against the paper's, pooled the same way). Without estimates,
+    the mean time of the measured points of its kind, else of those that learn as it does or
+    not (a baseline only tests: where none was measured yet, the shortest measured point
+    stands in for it, not a training run)."""
     if plan is None:
         return None
+    estimates = expected_cpu_s if expected_cpu_s and len(expected_cpu_s) == len(plan) else None
     measured: dict[str, list[float]] = {}
+    per_estimate: dict[str, list[float]] = {}
     for r in records:
         copied = (r.get("result") or {}).get("copied")
         if r["num"] < len(plan) and outcome(r) == "finished" and r.get("seconds") and not copied:
             measured.setdefault(kind(plan[r["num"]]), []).append(r["seconds"])
+            if estimates and estimates[r["num"]] > 0:
+                ratio = r["seconds"] / estimates[r["num"]]
+                per_estimate.setdefault(kind(plan[r["num"]]), []).append(ratio)
     if not measured:
         return None
 
@@ -269,6 +284,9 @@ def eta_seconds(records: list[dict], plan: list[list[str]] | None, now: float) -
 
     def expected(num: int) -> float:
         method = kind(plan[num])
+        if per_estimate:
+            ratios = per_estimate.get(method) or [x for xs in per_estimate.values() for x in xs]
+            return mean(ratios) * estimates[num]
         if method in measured:
             return mean(measured[method])
         alike = [s for m, times in measured.items() if learns(m) == learns(method) for s in times]
@@ -315,17 +333,19 @@ class Progress:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def plan(self) -> list[list[str]] | None:
-        """The sweep's jobs as lcbench's sweeper wrote them (None with another sweeper)."""
+    def plan(self) -> tuple[list[list[str]] | None, list[float] | None]:
+        """The sweep's jobs as lcbench's sweeper wrote them, and each one's expected CPU
+        seconds (None with another sweeper; no estimates where a job did not compose)."""
         try:
-            return json.loads((self.sweep_dir / PLAN_FILE).read_text())["jobs"]
+            written = json.loads((self.sweep_dir / PLAN_FILE).read_text())
+            return written["jobs"], written.get("expected_cpu_s")
         except (OSError, ValueError, KeyError):
-            return None
+            return None, None
 
     def poll(self) -> list[str]:
         """Print (and return) the lines of the points finished since the last poll."""
         records = read_records(self.sweep_dir)
-        plan = self.plan()
+        plan, expected = self.plan()
         total = f"/{len(plan)}" if plan else ""
         lines = []
         for record in records:
@@ -333,7 +353,7 @@ class Progress:
                 continue
             self.done.add(record["num"])
             line = f"[{len(self.done)}{total}] {label(record, self.swept)}: {what_it_did(record)}"
-            eta = eta_seconds(records, plan, time.time())
+            eta = eta_seconds(records, plan, time.time(), expected)
             if eta is not None and plan and len(self.done) < len(plan):
                 line += f" | ETA {duration(eta)}"
             lines.append(line)

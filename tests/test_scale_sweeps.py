@@ -361,6 +361,29 @@ def test_a_sweep_is_one_parent_run_found_again_and_tells_its_progress(run_pipeli
     assert child.data.tags[PARENT_RUN_TAG] == new
 
 
+def test_the_eta_scales_each_point_by_the_sweepers_estimate():
+    """one_at_a_time's jobs are all of one kind (DQN pooled with rule-based DQN), but the
+    published code's network costs ~10x the paper's: with the sweeper's estimates a point
+    takes its estimate at the measured seconds per estimated second, of its kind, else all."""
+    plan = [["method=dqn", f"world={w}"] for w in ("keras_network", "default", "no_yield")]
+    plan.append(["method=keep_lane", "world=default"])
+    estimates = [1000.0, 100.0, 100.0, 5.0]
+    now = 10_000.0
+    records = [
+        {"num": 1, "status": "COMPLETED", "seconds": 300.0, "started": now - 300.0},
+        {"num": 0, "status": "RUNNING", "started": now - 1000.0},
+    ]
+    records = [{**r, "result": {"ran": True}} for r in records]
+    # no_yield as default (300 s); keras_network 3,000 s, 1,000 of them run; keep_lane 15 s
+    assert _sweep.eta_seconds(records, plan, now, estimates) == 2000.0
+    assert _sweep.eta_seconds(records, plan, now) == 300.0  # without: the kind's mean
+    records.append(
+        {"num": 3, "status": "COMPLETED", "seconds": 10.0, "started": now, "result": {"ran": True}}
+    )
+    assert _sweep.eta_seconds(records, plan, now, estimates) == 2000.0  # keep_lane's own ratio
+    assert _sweep.eta_seconds(records, plan, now, estimates[:3]) == 300.0  # not the plan's
+
+
 def test_a_process_freezes_its_heap_before_its_final_collections():
     """The stages and every command register gc.freeze at exit (lcbench.process), and it runs
     before the handlers registered earlier, not before exit: a sweep waits for its workers'

@@ -1,9 +1,11 @@
-"""lcbench's sweeper: the basic sweeper with the seeds of a configuration grouped into jobs, and
-the grouping changes nothing a run computes."""
+"""lcbench's sweeper: the basic sweeper with the seeds of a configuration grouped into jobs (the
+grouping changes nothing a run computes), launched longest first by lcbench.cost's estimate."""
 
 from __future__ import annotations
 
+import json
 import os
+import statistics
 import subprocess
 import sys
 
@@ -12,6 +14,11 @@ from conftest import REPO
 from mlflow.tracking import MlflowClient
 
 from hydra_plugins.lcbench_sweeper.grouped_sweeper import group_seeds
+from lcbench import cost
+from lcbench.config import AgentConfig, Config, MethodConfig, TrainConfig
+from lcbench.env.config import TRAFFIC_CORES, EnvConfig
+from lcbench.names import NETWORKS
+from lcbench.tracking.archive import read_archive
 from pipelines.reproduce import pooled_methods, seeds_per_job, sweep_command
 from pipelines.schema import ReproduceConfig
 
@@ -184,3 +191,131 @@ def test_a_pooled_job_makes_the_runs_of_separate_jobs(tmp_path):
 
 def _results(run) -> dict:
     return {k: v for k, v in run.data.metrics.items() if not k.startswith("perf/")}
+
+
+def _planned(tmp_path, *overrides: str) -> dict:
+    """The jobs lcbench's sweeper plans for `overrides` (as `--multirun` sweeps them, the
+    experiment's own sweep params included), in the order it launches them, and its plan
+    file; the sweeper is Hydra's own instance of it, and nothing is launched."""
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.plugins import Plugins
+    from hydra.types import HydraContext, RunMode
+
+    from hydra_plugins.lcbench_sweeper.grouped_sweeper import PLAN_FILE
+    from pipelines._common import CONF_DIR
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+            loader = GlobalHydra.instance().config_loader()
+            master = loader.load_configuration(
+                "config", [*overrides, f"hydra.sweep.dir={tmp_path}"], RunMode.MULTIRUN
+            )
+            sweeper = Plugins.instance().instantiate_sweeper(
+                config=master,
+                hydra_context=HydraContext(config_loader=loader, callbacks=None),
+                task_function=None,
+            )
+            params = [f"{k}={v}" for k, v in (sweeper.params or {}).items()]
+            params += [o for o in overrides if not o.startswith(("experiment=", "hydra."))]
+            parsed = OverridesParser.create(config_loader=loader).parse_overrides(params)
+            (jobs,) = sweeper.split_arguments(parsed, None)
+    finally:
+        GlobalHydra.instance().clear()
+    plan = json.loads((tmp_path / PLAN_FILE).read_text())
+    assert plan["jobs"] == jobs
+    return plan
+
+
+def _method(job: list[str]) -> str:
+    return next(o.partition("=")[2] for o in job if o.startswith("method="))
+
+
+def test_a_sweep_starts_its_longest_jobs_first(tmp_path):
+    """The paper table's order puts rules_only first; its two learning jobs now start first,
+    and the three baselines fill the cores after them (each job's expected CPU, descending)."""
+    plan = _planned(tmp_path / "table", "experiment=paper_table", "hydra.sweeper.seeds_per_job=5")
+    assert [_method(job) for job in plan["jobs"]] == [
+        "dqn",
+        "rule_dqn",
+        "rules_only",
+        "keep_lane",
+        "mobil",
+    ]
+    costs = plan["expected_cpu_s"]
+    assert costs == sorted(costs, reverse=True) and costs[0] == costs[1] > 20 * costs[2]
+    # one_at_a_time lists the published code's network last: its jobs are the dearest
+    plan = _planned(
+        tmp_path / "one",
+        "experiment=one_at_a_time",
+        "hydra.sweeper.seeds_per_job=0",
+        "hydra.sweeper.pool=['method=dqn','method=rule_dqn']",
+    )
+    worlds = [next(o for o in job if o.startswith("world=")) for job in plan["jobs"]]
+    assert worlds[:2] == ["world=keras_network", "world=code_updates"]
+    assert len(worlds) == 10 and all("pool=['method=rule_dqn']" in job for job in plan["jobs"])
+
+
+def test_a_sweep_with_a_point_that_does_not_validate_keeps_its_order(tmp_path):
+    plan = _planned(tmp_path, "method=keep_lane,dqn", "agent.lr=0.00025,0")
+    assert [j[:2] for j in plan["jobs"]] == [
+        ["method=keep_lane", "agent.lr=0.00025"],
+        ["method=keep_lane", "agent.lr=0"],
+        ["method=dqn", "agent.lr=0.00025"],
+        ["method=dqn", "agent.lr=0"],
+    ]
+    assert "expected_cpu_s" not in plan
+
+
+def _learner(network="paper", updates=1, update_batch=None, core="fast", **job) -> Config:
+    agent = AgentConfig(network=network, updates_per_decision=updates, update_batch=update_batch)
+    return Config(env=EnvConfig(traffic_core=core), agent=agent, **job)
+
+
+def test_the_cost_model_ranks_the_committed_runs_as_they_ran():
+    """lcbench.cost against the committed train runs' CPU per agent-decision (results/runs,
+    float32), by learner and traffic core: the same order, and each within 2x."""
+    measured: dict[tuple, list[float]] = {}
+    for path in sorted((REPO / "results" / "runs").glob("*-train.json.gz")):
+        record = read_archive(path)
+        params, metrics = record["params"], record["metrics"]
+        if params.get("agent.precision", "float32") != "float32" or "perf/decisions" not in metrics:
+            continue
+        batch = params["agent.update_batch"]
+        key = (
+            params["agent.network"],
+            int(params["agent.updates_per_decision"]),
+            None if batch == "None" else int(batch),
+            params["env.traffic_core"],
+        )
+        cpu, decisions = metrics["perf/cpu_seconds"][-1][1], metrics["perf/decisions"][-1][1]
+        measured.setdefault(key, []).append(1e3 * cpu / decisions)
+    assert len(measured) >= 5, sorted(measured)  # paper, SUMO, code updates, Keras, code learner
+    medians = {key: statistics.median(ms) for key, ms in measured.items()}
+    model = {
+        key: cost.decision_ms(_learner(*key)) + cost.update_ms(_learner(*key)) for key in medians
+    }
+    assert sorted(medians, key=medians.get) == sorted(model, key=model.get), (medians, model)
+    for key in medians:
+        assert 0.5 < medians[key] / model[key] < 2.0, (key, medians[key], model[key])
+
+
+def test_a_jobs_cost_counts_its_agents_laps_and_tests():
+    one = cost.expected_cpu_s(_learner())
+    assert cost.expected_cpu_s(_learner(seeds=[0, 1, 2])) == pytest.approx(3 * one)
+    assert cost.expected_cpu_s(_learner(seeds=[0, 1], pool=["method=rule_dqn"])) == (
+        pytest.approx(4 * one)
+    )
+    baseline = cost.expected_cpu_s(_learner(method=MethodConfig("keep_lane")))
+    assert baseline * 50 < one  # 10 test laps against 100 laps of training and 10 of tests
+    assert cost.expected_cpu_s(_learner(train=TrainConfig(episodes=200))) > 1.9 * one
+    untested = cost.expected_cpu_s(_learner(train=TrainConfig(test_after=False)))
+    assert untested == pytest.approx(one - baseline)
+    assert cost.expected_cpu_s(_learner(network="keras_as_run")) > 5 * one
+    assert cost.expected_cpu_s(_learner(core="sumo")) > one
+    for core in TRAFFIC_CORES:  # every core and network has its constants
+        assert cost.decision_ms(_learner(core=core)) > 0
+    for network in NETWORKS:
+        assert cost.update_ms(_learner(network=network)) > 0

@@ -14,17 +14,34 @@ for every one of them in one process (K = seeds x configurations; lcbench refuse
 configurations that cannot share a learner and a road, `lcbench.config.pool_mismatch`).
 
     python -m pipelines.train --multirun experiment=paper_table hydra.sweeper.seeds_per_job=5
+
+The jobs then run longest first, by the CPU each is expected to take (`lcbench.cost`, from
+each job's composed config): the launcher hands jobs to free workers in order, so the short
+ones fill the cores at the end instead of a long one starting last and running alone. Jobs
+expected to cost the same keep their order; if a job's config does not compose or validate,
+the sweep keeps Hydra's order (and that point fails alone when it runs, as it would anyway).
 """
+
 # No `from __future__ import annotations`: Hydra imports plugins without registering the module,
 # and dataclasses then cannot resolve string annotations.
 
 import json
+import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.config_store import ConfigStore
 from hydra.core.override_parser.types import Override
+from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write
+from omegaconf.errors import OmegaConfBaseException
+
+from lcbench.config import validate
+from lcbench.cost import expected_cpu_s
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -105,9 +122,47 @@ class GroupedSweeper(BasicSweeper):
         jobs = group_seeds(jobs, self.seeds_per_job, self.pool)
         config = getattr(self, "config", None)  # set by setup(), i.e. in a sweep
         if config is not None:
+            costs = self._expected_cpu_s(jobs)
+            plan: dict = {"jobs": jobs}
+            if costs is not None:
+                order = longest_first(costs)
+                jobs = [jobs[i] for i in order]
+                plan = {"jobs": jobs, "expected_cpu_s": [costs[i] for i in order]}
             sweep_dir = Path(config.hydra.sweep.dir)
             sweep_dir.mkdir(parents=True, exist_ok=True)
-            (sweep_dir / PLAN_FILE).write_text(json.dumps({"jobs": jobs}) + "\n")
+            (sweep_dir / PLAN_FILE).write_text(json.dumps(plan) + "\n")
         if max_batch_size is None:
             return [jobs]
         return list(BasicSweeper.split_overrides_to_chunks(jobs, max_batch_size))
+
+    def _expected_cpu_s(self, jobs: list[list[str]]) -> list[float] | None:
+        """Each job's expected CPU seconds from its composed config, or None if one does not
+        compose or validate. The composed jobs are not composed again before launching
+        (`validate_batch_is_legal`)."""
+        self._composed: set[tuple[str, ...]] = set()
+        costs = []
+        for job in jobs:
+            try:
+                cfg = self.hydra_context.config_loader.load_sweep_config(self.config, list(job))
+                costs.append(expected_cpu_s(validate(OmegaConf.to_object(_task_config(cfg)))))
+            except (HydraException, OmegaConfBaseException, ValueError) as exc:
+                log.debug("jobs kept in Hydra's order: %s does not compose (%s)", job, exc)
+                return None
+            self._composed.add(tuple(job))
+        return costs
+
+    def validate_batch_is_legal(self, batch: Sequence[Sequence[str]]) -> None:
+        composed = getattr(self, "_composed", set())
+        super().validate_batch_is_legal([job for job in batch if tuple(job) not in composed])
+
+
+def longest_first(costs: list[float]) -> list[int]:
+    """The jobs' indices by expected cost, longest first; equal costs keep their order."""
+    return sorted(range(len(costs)), key=lambda i: -costs[i])
+
+
+def _task_config(cfg: DictConfig) -> DictConfig:
+    """A composed sweep config without its `hydra` node, as the task function receives it."""
+    with read_write(cfg), open_dict(cfg):
+        del cfg["hydra"]
+    return cfg
