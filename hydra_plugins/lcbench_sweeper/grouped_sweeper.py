@@ -35,10 +35,9 @@ from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.config_store import ConfigStore
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
-from omegaconf import DictConfig, OmegaConf, open_dict, read_write
+from omegaconf import DictConfig, open_dict, read_write
 from omegaconf.errors import OmegaConfBaseException
 
-from lcbench.config import validate
 from lcbench.cost import expected_cpu_s
 
 log = logging.getLogger(__name__)
@@ -123,11 +122,10 @@ class GroupedSweeper(BasicSweeper):
         config = getattr(self, "config", None)  # set by setup(), i.e. in a sweep
         if config is not None:
             costs = self._expected_cpu_s(jobs)
-            plan: dict = {"jobs": jobs}
             if costs is not None:
                 order = longest_first(costs)
-                jobs = [jobs[i] for i in order]
-                plan = {"jobs": jobs, "expected_cpu_s": [costs[i] for i in order]}
+                jobs, costs = [jobs[i] for i in order], [costs[i] for i in order]
+            plan = {"jobs": jobs} if costs is None else {"jobs": jobs, "expected_cpu_s": costs}
             sweep_dir = Path(config.hydra.sweep.dir)
             sweep_dir.mkdir(parents=True, exist_ok=True)
             (sweep_dir / PLAN_FILE).write_text(json.dumps(plan) + "\n")
@@ -139,12 +137,14 @@ class GroupedSweeper(BasicSweeper):
         """Each job's expected CPU seconds from its composed config, or None if one does not
         compose or validate. The composed jobs are not composed again before launching
         (`validate_batch_is_legal`)."""
+        from pipelines._common import to_config  # not at import: pipelines imports this module
+
         self._composed: set[tuple[str, ...]] = set()
         costs = []
         for job in jobs:
             try:
                 cfg = self.hydra_context.config_loader.load_sweep_config(self.config, list(job))
-                costs.append(expected_cpu_s(validate(OmegaConf.to_object(_task_config(cfg)))))
+                costs.append(expected_cpu_s(to_config(_task_config(cfg))))
             except (HydraException, OmegaConfBaseException, ValueError) as exc:
                 log.debug("jobs kept in Hydra's order: %s does not compose (%s)", job, exc)
                 return None
